@@ -1,0 +1,284 @@
+"""Mesh sets: discover objects, validate and normalise them, and write the mesh index.
+
+A mesh set is the embedded procedural set (``source: procedural``), a folder laid out as
+``ROOT/<category>/<object file or folder>`` (ShapeNet's ``models/model_normalized.obj``
+included), or a CSV manifest ``object_id,category,path``. Every object becomes one row of
+``data/meshes/index.parquet``; a bad object is a ``rejected`` row with its reason, never a
+crash. Normalisation follows the protocol: bounding-box centre at the origin, longest side 1.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+import os
+import re
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import trimesh
+from tqdm import tqdm
+
+from pipeline import procedural
+from pipeline.params import MeshesConfig
+
+log = logging.getLogger(__name__)
+
+MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+INDEX_SCHEMA = pa.schema([
+    ("object_id", pa.string()), ("category", pa.string()), ("source_path", pa.string()),
+    ("mesh_path", pa.string()), ("sha256", pa.string()), ("n_vertices", pa.int64()),
+    ("n_faces", pa.int64()), ("extent_x", pa.float64()), ("extent_y", pa.float64()),
+    ("extent_z", pa.float64()), ("transform", pa.list_(pa.float64(), 16)),
+    ("status", pa.string()), ("reason", pa.string()),
+])
+
+
+class MeshSetError(ValueError):
+    """A mesh set that cannot be indexed at all (as opposed to one bad object)."""
+
+
+class RejectedMesh(ValueError):
+    """One object that cannot be used; the message is the reason stored in the index."""
+
+
+@dataclass(frozen=True)
+class SourceObject:
+    object_id: str
+    category: str
+    path: Path
+
+
+# --- discovery -----------------------------------------------------------------------------
+
+def _sanitise(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "object"
+
+
+def _object_file(entry: Path) -> Path:
+    """The mesh file of one object entry (a file, or a folder holding one)."""
+    if entry.is_file():
+        return entry
+    shapenet = entry / "models" / "model_normalized.obj"
+    if shapenet.is_file():
+        return shapenet
+    candidates = sorted(p for p in entry.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    # A folder without a mesh is kept as its own path and rejected with a reason later.
+    return candidates[0] if candidates else entry
+
+
+def discover_folder(root: Path) -> list[SourceObject]:
+    """Objects of a ``ROOT/<category>/<object>`` folder, sorted by category then name."""
+    objects, seen = [], set()
+    for category_dir in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        for entry in sorted(p for p in category_dir.iterdir() if not p.name.startswith(".")):
+            if entry.is_file() and entry.suffix.lower() in (".mtl", ".png", ".jpg", ".jpeg", ".bin", ".txt", ".json"):
+                continue  # a companion file of a mesh next to it
+            object_id = _sanitise(f"{category_dir.name}_{entry.stem if entry.is_file() else entry.name}")
+            if object_id in seen:
+                object_id = _sanitise(f"{category_dir.name}_{entry.name}")
+            seen.add(object_id)
+            objects.append(SourceObject(object_id, category_dir.name, _object_file(entry)))
+    return objects
+
+
+def discover_manifest(manifest: Path) -> list[SourceObject]:
+    """Objects of a CSV manifest with columns object_id,category,path (relative to the CSV)."""
+    with manifest.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = {"object_id", "category", "path"} - set(reader.fieldnames or ())
+        if missing:
+            raise MeshSetError(f"{manifest}: manifest lacks column(s) {', '.join(sorted(missing))}; "
+                               f"expected object_id,category,path")
+        objects = []
+        for line, row in enumerate(reader, start=2):
+            if not row["object_id"] or not row["category"] or not row["path"]:
+                raise MeshSetError(f"{manifest}:{line}: empty object_id, category or path")
+            path = Path(row["path"])
+            objects.append(SourceObject(row["object_id"], row["category"],
+                                        path if path.is_absolute() else manifest.parent / path))
+    ids = Counter(o.object_id for o in objects)
+    duplicates = sorted(i for i, n in ids.items() if n > 1)
+    if duplicates:
+        raise MeshSetError(f"{manifest}: duplicate object_id(s) {', '.join(duplicates[:5])}")
+    return sorted(objects, key=lambda o: (o.category, o.object_id))
+
+
+# --- loading and validation ----------------------------------------------------------------
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_mesh(path: Path) -> trimesh.Trimesh:
+    """Load any trimesh-readable file as one mesh, flattening scenes with their transforms."""
+    loaded = trimesh.load(str(path), process=False)
+    if isinstance(loaded, trimesh.Scene):
+        if not loaded.geometry:
+            raise RejectedMesh("empty scene")
+        if all(not isinstance(g, trimesh.Trimesh) for g in loaded.geometry.values()):
+            raise RejectedMesh("point cloud or curves, no faces")
+        loaded = loaded.to_mesh()
+    if isinstance(loaded, trimesh.PointCloud):
+        raise RejectedMesh("point cloud, no faces")
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise RejectedMesh(f"not a triangle mesh ({type(loaded).__name__})")
+    return loaded
+
+
+def validate(mesh: trimesh.Trimesh, config: MeshesConfig) -> None:
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise RejectedMesh("empty mesh (no faces)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise RejectedMesh("NaN or infinite vertex coordinates")
+    if len(mesh.faces) > config.max_faces:
+        raise RejectedMesh(f"{len(mesh.faces)} faces exceed meshes.max_faces={config.max_faces}")
+    used = mesh.vertices[np.unique(mesh.faces)]
+    if float(np.max(used.max(axis=0) - used.min(axis=0))) <= 1e-9:
+        raise RejectedMesh("zero extent (all vertices coincide)")
+
+
+def normalising_transform(mesh: trimesh.Trimesh) -> np.ndarray:
+    """4x4 that moves the bounding-box centre to the origin and scales the longest side to 1."""
+    used = mesh.vertices[np.unique(mesh.faces)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    scale = 1.0 / float(np.max(hi - lo))
+    transform = np.eye(4)
+    transform[:3, :3] *= scale
+    transform[:3, 3] = -scale * (lo + hi) / 2
+    return transform
+
+
+def load_normalized_mesh(mesh_path: str | Path, transform=None) -> trimesh.Trimesh:
+    """The mesh of one index row, normalised: what the render stage draws."""
+    mesh = load_mesh(Path(mesh_path))
+    if transform is not None:
+        matrix = np.asarray(transform, dtype=np.float64).reshape(4, 4)
+        if not np.allclose(matrix, np.eye(4)):
+            mesh.apply_transform(matrix)
+    return mesh
+
+
+def _row(obj_id: str, category: str, source: str, mesh_path: str, sha: str, mesh=None,
+         transform=None, reason: str = "") -> dict:
+    extents = (np.zeros(3) if mesh is None else
+               (mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)) @ np.abs(transform[:3, :3]).T)
+    return {"object_id": obj_id, "category": category, "source_path": source, "mesh_path": mesh_path,
+            "sha256": sha, "n_vertices": 0 if mesh is None else len(mesh.vertices),
+            "n_faces": 0 if mesh is None else len(mesh.faces),
+            "extent_x": float(extents[0]), "extent_y": float(extents[1]), "extent_z": float(extents[2]),
+            "transform": (np.eye(4) if transform is None else transform).reshape(-1).tolist(),
+            "status": "rejected" if reason else "ok", "reason": reason}
+
+
+def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
+    """One index row for a user mesh, referenced in place with its normalising transform."""
+    path, source = obj.path, str(obj.path)
+    if not path.is_file():
+        return _row(obj.object_id, obj.category, source, source, "", reason="no mesh file found")
+    sha = sha256_file(path)
+    size_mb = path.stat().st_size / 2**20
+    if size_mb > config.max_file_mb:
+        return _row(obj.object_id, obj.category, source, source, sha,
+                    reason=f"file is {size_mb:.1f} MB, over meshes.max_file_mb={config.max_file_mb}")
+    if path.suffix.lower() not in MESH_EXTENSIONS:
+        return _row(obj.object_id, obj.category, source, source, sha,
+                    reason=f"unsupported file type '{path.suffix}' (expected {', '.join(MESH_EXTENSIONS)})")
+    try:
+        mesh = load_mesh(path)
+        validate(mesh, config)
+    except RejectedMesh as err:
+        return _row(obj.object_id, obj.category, source, source, sha, reason=str(err))
+    except Exception as err:  # noqa: BLE001 - any loader failure is this object's problem only
+        return _row(obj.object_id, obj.category, source, source, sha,
+                    reason=f"unreadable: {type(err).__name__}: {str(err)[:200]}")
+    return _row(obj.object_id, obj.category, source, source, sha, mesh, normalising_transform(mesh))
+
+
+def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
+    """Generate the embedded set as GLB files under ``out_dir``; one index row per object."""
+    categories = config.categories or tuple(sorted(procedural.CATEGORIES))
+    unknown = sorted(set(categories) - set(procedural.CATEGORIES))
+    if unknown:
+        raise MeshSetError(f"meshes.categories: unknown procedural categories {', '.join(unknown)}; "
+                           f"available: {', '.join(sorted(procedural.CATEGORIES))}")
+    rows = []
+    jobs = [(c, i) for c in sorted(categories) for i in range(config.objects_per_category)]
+    for category, i in tqdm(jobs, desc="meshes", unit="obj", disable=None):
+        object_id = f"{category}_{i:04d}"
+        mesh = procedural.make_object(category, config.seed, object_id)
+        path = out_dir / category / f"{object_id}.glb"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, mesh.export(file_type="glb"))
+        rows.append(_row(object_id, category, f"procedural:{category}/{i}", path.as_posix(),
+                         sha256_file(path), mesh, np.eye(4)))
+    return rows
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def discover(source: str) -> list[SourceObject]:
+    path = Path(source)
+    if not path.exists():
+        raise MeshSetError(f"meshes.source: '{source}' does not exist (expected 'procedural', a folder "
+                           f"ROOT/<category>/<object> or a CSV manifest object_id,category,path)")
+    if path.is_dir():
+        return discover_folder(path)
+    if path.suffix.lower() == ".csv":
+        return discover_manifest(path)
+    raise MeshSetError(f"meshes.source: '{source}' is neither a folder nor a .csv manifest")
+
+
+def build_index(config: MeshesConfig, out_dir: Path) -> pa.Table:
+    """Index the configured mesh set; raises MeshSetError when fewer than 2 categories remain usable."""
+    if config.source == "procedural":
+        rows = build_procedural(config, out_dir)
+    else:
+        objects = discover(config.source)
+        if not objects:
+            raise MeshSetError(f"meshes.source: '{config.source}' holds no objects")
+        rows = [index_external(o, config) for o in tqdm(objects, desc="meshes", unit="obj", disable=None)]
+    table = pa.Table.from_pylist(rows, schema=INDEX_SCHEMA)
+    summarise(rows)
+    usable = sorted({r["category"] for r in rows if r["status"] == "ok"})
+    if len(usable) < 2:
+        raise MeshSetError(f"meshes.source: '{config.source}' has {len(usable)} usable categories "
+                           f"({', '.join(usable) or 'none'}); a seen/unseen split needs at least 2")
+    return table
+
+
+def summarise(rows: list[dict]) -> str:
+    rejected = [r for r in rows if r["status"] != "ok"]
+    reasons = Counter(r["reason"].split(":")[0] for r in rejected)
+    line = f"{len(rejected)} of {len(rows)} objects rejected"
+    if reasons:
+        line += ": " + ", ".join(f"{n} {reason}" for reason, n in reasons.most_common())
+    log.info(line)
+    for r in rejected:
+        log.info("rejected %s (%s): %s", r["object_id"], r["source_path"], r["reason"])
+    return line
+
+
+def write_index(table: pa.Table, path: Path) -> None:
+    """Write the index atomically; parquet bytes depend only on the rows."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd", use_dictionary=False, write_statistics=False)
+    os.replace(tmp, path)
+
+
+def read_index(path: Path, only_ok: bool = True) -> list[dict]:
+    rows = pq.read_table(path).to_pylist()
+    return [r for r in rows if r["status"] == "ok"] if only_ok else rows

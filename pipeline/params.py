@@ -1,0 +1,127 @@
+"""The parameter contract: ``params.yaml`` as one typed, validated, frozen object.
+
+Each stage reads its own section (``params.render``, ``params.split`` ...). The library
+sections are declared next to their code (``render.config``, ``sacpose.config``); the
+pipeline's own sections are declared here. Load with :func:`load_params`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pipeline.config import ParamsError, from_mapping, to_mapping
+from render.config import RenderConfig
+from sacpose.config import LossConfig, ModelConfig
+
+__all__ = ["Params", "ParamsError", "load_params", "section_digest"]
+
+
+@dataclass(frozen=True)
+class MeshesConfig:
+    """Which mesh set to index, and how the embedded procedural set is generated."""
+
+    # "procedural" (the embedded set), a folder ROOT/<category>/<object>, or a CSV manifest
+    # with columns object_id,category,path. Relative paths resolve from the working directory.
+    source: str = "procedural"
+    seed: int = field(default=0, metadata={"min": 0})
+    objects_per_category: int = field(default=20, metadata={"min": 1, "max": 100_000})
+    # Procedural categories to build; empty means all of them.
+    categories: tuple[str, ...] = ()
+    # Files above this size are rejected rather than loaded (protects the render workers).
+    max_file_mb: float = field(default=256.0, metadata={"min": 0.001})
+    max_faces: int = field(default=2_000_000, metadata={"min": 1})
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Which categories are unseen (test) and which objects validate on seen categories."""
+
+    seed: int = field(default=0, metadata={"min": 0})
+    # Explicit held-out categories; when empty, `test_category_count` are drawn with the seed.
+    test_categories: tuple[str, ...] = ()
+    test_category_count: int = field(default=3, metadata={"min": 1})
+    val_fraction: float = field(default=0.1, metadata={"min": 0.0, "max": 0.9})
+
+
+@dataclass(frozen=True)
+class PackConfig:
+    """How views become query/reference pairs in Arrow shards."""
+
+    seed: int = field(default=0, metadata={"min": 0})
+    max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
+    min_mask_px: int = field(default=25, metadata={"min": 0})
+    train_pairs_per_object: int = field(default=24, metadata={"min": 1})
+    eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
+    shard_mb: float = field(default=64.0, metadata={"min": 0.01})
+    # Optional folder of background images for the fixed test-time perturbation.
+    background_dir: str | None = None
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of the train stage."""
+
+    seed: int = field(default=0, metadata={"min": 0})
+    epochs: int = field(default=10, metadata={"min": 1})
+    batch_size: int = field(default=16, metadata={"min": 1})
+    lr: float = field(default=3e-4, metadata={"min": 0.0})
+    weight_decay: float = field(default=0.05, metadata={"min": 0.0})
+    workers: int = field(default=2, metadata={"min": 0})
+    device: str = "auto"
+    deterministic: bool = True
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What the evaluate stage measures."""
+
+    thresholds_deg: tuple[float, ...] = (15.0, 30.0)
+    angle_bin_deg: float = field(default=15.0, metadata={"min": 1.0, "max": 180.0})
+    baselines: tuple[str, ...] = ("identity", "sift")
+
+
+@dataclass(frozen=True)
+class Params:
+    """Every setting and seed of the pipeline, one section per stage."""
+
+    meshes: MeshesConfig = MeshesConfig()
+    render: RenderConfig = RenderConfig()
+    split: SplitConfig = SplitConfig()
+    pack: PackConfig = PackConfig()
+    model: ModelConfig = ModelConfig()
+    loss: LossConfig = LossConfig()
+    train: TrainConfig = TrainConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
+
+
+def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:
+    """Validate a parsed YAML mapping into :class:`Params`; errors name the source."""
+    try:
+        return from_mapping(Params, data)
+    except ParamsError as err:
+        raise ParamsError(f"{source}: {err}") from None
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Read and validate a params file. A missing or malformed file is a clear error."""
+    path = Path(path)
+    if not path.is_file():
+        raise ParamsError(f"{path}: params file not found (run from the repository root or pass --params)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ParamsError(f"{path}: not valid YAML: {err}") from None
+    if data is not None and not isinstance(data, dict):
+        raise ParamsError(f"{path}: top level must be a mapping of sections, got {type(data).__name__}")
+    return parse_params(data, str(path))
+
+
+def section_digest(section: Any) -> str:
+    """A stable sha256 of one config section, stored beside outputs it produced."""
+    text = json.dumps(to_mapping(section), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()

@@ -1,0 +1,324 @@
+"""The embedded procedural mesh set: parametric families of real object categories.
+
+Every category is a function ``build_<category>(rng) -> list[Part]`` that draws at least
+three continuous shape parameters and some optional parts from ``rng``, so objects of one
+category share structure but differ in proportion and detail. Colouring happens after
+normalisation (:func:`make_object`): each part takes a colour from a seeded per-object
+palette, modulated by two linear gradients along random directions and a stripe pattern.
+Two non-parallel gradients are invariant under no rotation but the identity, which is what
+makes every object free of rotational symmetry in shape plus appearance.
+"""
+from __future__ import annotations
+
+import colorsys
+import hashlib
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+Rng = np.random.Generator
+
+# Longest triangle edge after normalisation: fine enough for the vertex-colour pattern
+# to read as texture, coarse enough to keep a GLB around 100 kB.
+MAX_EDGE = 0.09
+SECTIONS = 20
+
+
+@dataclass
+class Part:
+    """One primitive of an object and the palette slot that colours it."""
+
+    mesh: trimesh.Trimesh
+    colour_slot: int
+
+
+def stable_int(text: str) -> int:
+    """A process-independent 64-bit integer for ``text`` (Python's hash() is salted)."""
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
+
+
+def object_rng(seed: int, object_id: str) -> Rng:
+    """The generator for one object: its draws do not depend on any other object."""
+    return np.random.default_rng([seed, stable_int(object_id)])
+
+
+# --- primitives --------------------------------------------------------------------------
+
+def box(extents, centre) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
+
+
+def rod(start, end, radius: float) -> trimesh.Trimesh:
+    """A cylinder from ``start`` to ``end``."""
+    return trimesh.creation.cylinder(radius=radius, segment=[start, end], sections=SECTIONS)
+
+
+def ball(radius: float, centre, scale=(1.0, 1.0, 1.0)) -> trimesh.Trimesh:
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=radius)
+    mesh.apply_scale(scale)
+    mesh.apply_translation(centre)
+    return mesh
+
+
+def cone(radius: float, height: float, base_centre, flip: bool = False) -> trimesh.Trimesh:
+    mesh = trimesh.creation.cone(radius=radius, height=height, sections=SECTIONS)
+    if flip:
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0]))
+    mesh.apply_translation(base_centre)
+    return mesh
+
+
+def ring(major: float, minor: float, centre, axis=(0, 0, 1), arc: float = 2 * np.pi) -> trimesh.Trimesh:
+    """A torus (or a part of one, ``arc`` radians) around ``axis``."""
+    mesh = trimesh.creation.torus(major_radius=major, minor_radius=minor, major_sections=SECTIONS,
+                                  minor_sections=10)
+    if arc < 2 * np.pi - 1e-6:
+        angles = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
+        keep = np.all(np.abs(angles[mesh.faces]) <= arc / 2, axis=1)
+        mesh.update_faces(keep)
+        mesh.remove_unreferenced_vertices()
+    align = trimesh.geometry.align_vectors([0, 0, 1], axis)
+    mesh.apply_transform(align)
+    mesh.apply_translation(centre)
+    return mesh
+
+
+def rotated(mesh: trimesh.Trimesh, angle: float, axis, point=(0, 0, 0)) -> trimesh.Trimesh:
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(angle, axis, point))
+    return mesh
+
+
+# --- categories (z is up, x is the object's front-to-back axis) ---------------------------
+
+def build_mug(rng: Rng) -> list[Part]:
+    radius, height = rng.uniform(0.28, 0.45), rng.uniform(0.55, 1.0)
+    handle_size, handle_thickness = rng.uniform(0.18, 0.32) * height, rng.uniform(0.03, 0.06)
+    parts = [Part(rod([0, 0, 0], [0, 0, height], radius), 0),
+             Part(ring(handle_size, handle_thickness, [radius, 0, height * rng.uniform(0.4, 0.6)],
+                       axis=(0, 1, 0), arc=np.pi * 1.1), 1)]
+    if rng.random() < 0.5:  # a coloured band
+        z = height * rng.uniform(0.2, 0.8)
+        parts.append(Part(rod([0, 0, z], [0, 0, z + height * 0.12], radius * 1.03), 2))
+    return parts
+
+
+def build_chair(rng: Rng) -> list[Part]:
+    width, depth = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6)
+    seat_z, back_h, leg_r = rng.uniform(0.4, 0.6), rng.uniform(0.3, 0.7), rng.uniform(0.02, 0.04)
+    parts = [Part(box([depth, width, 0.05], [0, 0, seat_z]), 0),
+             Part(box([0.05, width, back_h], [-depth / 2, 0, seat_z + back_h / 2]), 1)]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            x, y = sx * (depth / 2 - leg_r), sy * (width / 2 - leg_r)
+            parts.append(Part(rod([x, y, 0], [x, y, seat_z], leg_r), 2))
+    if rng.random() < 0.5:  # armrests
+        for sy in (-1, 1):
+            parts.append(Part(box([depth * 0.8, 0.04, 0.04], [0, sy * width / 2, seat_z + 0.2]), 3))
+    return parts
+
+
+def build_table(rng: Rng) -> list[Part]:
+    length, width, height = rng.uniform(0.8, 1.4), rng.uniform(0.4, 0.8), rng.uniform(0.5, 0.8)
+    leg_r = rng.uniform(0.02, 0.05)
+    parts = [Part(box([length, width, 0.05], [0, 0, height]), 0)]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            x, y = sx * (length / 2 - 0.06), sy * (width / 2 - 0.06)
+            parts.append(Part(rod([x, y, 0], [x, y, height], leg_r), 1))
+    if rng.random() < 0.5:  # a lower shelf
+        parts.append(Part(box([length * 0.9, width * 0.9, 0.03], [0, 0, height * 0.3]), 2))
+    if rng.random() < 0.5:  # a drawer on one side
+        parts.append(Part(box([length * 0.3, 0.04, 0.1], [length * 0.2, width / 2, height - 0.08]), 3))
+    return parts
+
+
+def build_lamp(rng: Rng) -> list[Part]:
+    base_r, pole_h, shade_r = rng.uniform(0.15, 0.3), rng.uniform(0.6, 1.2), rng.uniform(0.15, 0.3)
+    lean = rng.uniform(0.1, 0.35) * pole_h
+    top = np.array([lean, 0, pole_h])
+    parts = [Part(rod([0, 0, 0], [0, 0, 0.05], base_r), 0),
+             Part(rod([0, 0, 0.05], top, 0.02), 1),
+             Part(cone(shade_r, shade_r * 1.2, top + [0, 0, -shade_r * 0.9]), 2)]
+    if rng.random() < 0.5:  # a switch knob on the base
+        parts.append(Part(box([0.06, 0.04, 0.04], [base_r * 0.6, base_r * 0.3, 0.07]), 3))
+    return parts
+
+
+def build_car(rng: Rng) -> list[Part]:
+    length, width, height = rng.uniform(0.9, 1.3), rng.uniform(0.4, 0.55), rng.uniform(0.2, 0.3)
+    cabin, wheel_r = rng.uniform(0.4, 0.6), rng.uniform(0.08, 0.13)
+    parts = [Part(box([length, width, height], [0, 0, wheel_r + height / 2]), 0),
+             Part(box([length * cabin, width * 0.85, height * 0.8],
+                      [-length * 0.1, 0, wheel_r + height * 1.4]), 1)]
+    for x in (-length * 0.33, length * 0.33):
+        for sy in (-1, 1):
+            parts.append(Part(rod([x, sy * width / 2, wheel_r], [x, sy * (width / 2 + 0.06), wheel_r],
+                                  wheel_r), 2))
+    if rng.random() < 0.5:  # rear spoiler
+        parts.append(Part(box([0.08, width, 0.03], [-length / 2, 0, wheel_r + height + 0.08]), 3))
+    parts.append(Part(box([0.02, width * 0.6, height * 0.3], [length / 2, 0, wheel_r + height * 0.5]), 4))
+    return parts
+
+
+def build_airplane(rng: Rng) -> list[Part]:
+    length, radius = rng.uniform(1.0, 1.6), rng.uniform(0.06, 0.12)
+    span, chord, tail_h = rng.uniform(0.8, 1.5), rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3)
+    parts = [Part(rod([-length / 2, 0, 0], [length / 2, 0, 0], radius), 0),
+             Part(cone(radius, radius * 3, [length / 2, 0, 0]).apply_transform(
+                 trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0], [length / 2, 0, 0])), 1),
+             Part(box([chord, span, 0.03], [length * 0.05, 0, 0]), 2),
+             Part(box([chord * 0.6, span * 0.35, 0.02], [-length / 2 + chord * 0.3, 0, 0]), 2),
+             Part(box([chord * 0.6, 0.02, tail_h], [-length / 2 + chord * 0.3, 0, tail_h / 2]), 3)]
+    if rng.random() < 0.6:  # engines under the wings
+        for sy in (-1, 1):
+            y = sy * span * 0.25
+            parts.append(Part(rod([0.1, y, -0.07], [0.3, y, -0.07], radius * 0.5), 4))
+    return parts
+
+
+def build_bench(rng: Rng) -> list[Part]:
+    length, depth, height = rng.uniform(1.0, 1.6), rng.uniform(0.3, 0.45), rng.uniform(0.35, 0.5)
+    slats = int(rng.integers(2, 5))
+    parts = []
+    for i in range(slats):
+        y = (i + 0.5) / slats * depth - depth / 2
+        parts.append(Part(box([length, depth / slats * 0.8, 0.04], [0, y, height]), i % 2))
+    for x in (-length * 0.42, length * 0.42):
+        parts.append(Part(box([0.05, depth, height], [x, 0, height / 2]), 2))
+    if rng.random() < 0.6:  # backrest
+        back_h = rng.uniform(0.2, 0.4)
+        parts.append(Part(box([length, 0.04, back_h], [0, -depth / 2, height + back_h / 2 + 0.05]), 3))
+    return parts
+
+
+def build_shelf(rng: Rng) -> list[Part]:
+    width, height, depth = rng.uniform(0.5, 1.0), rng.uniform(0.8, 1.6), rng.uniform(0.25, 0.4)
+    boards = int(rng.integers(3, 6))
+    parts = [Part(box([depth, 0.03, height], [0, sy * width / 2, height / 2]), 0) for sy in (-1, 1)]
+    for i in range(boards):
+        parts.append(Part(box([depth, width, 0.03], [0, 0, i * height / (boards - 1)]), 1 + i % 2))
+    if rng.random() < 0.6:  # back panel
+        parts.append(Part(box([0.02, width, height], [-depth / 2, 0, height / 2]), 3))
+    parts.append(Part(box([depth * 0.5, width * 0.2, height / (boards - 1) * 0.5],
+                          [0, width * rng.uniform(-0.3, 0.3), height / (boards - 1) * 0.25 + 0.02]), 4))
+    return parts
+
+
+def build_teapot(rng: Rng) -> list[Part]:
+    radius, squash = rng.uniform(0.3, 0.45), rng.uniform(0.6, 0.9)
+    spout_len, handle = rng.uniform(0.25, 0.45), rng.uniform(0.12, 0.2)
+    z = radius * squash
+    parts = [Part(ball(radius, [0, 0, z], (1, 1, squash)), 0),
+             Part(rod([radius * 0.8, 0, z * 0.8], [radius + spout_len, 0, z * 1.5], 0.04), 1),
+             Part(ring(handle, 0.03, [-radius, 0, z], axis=(0, 1, 0), arc=np.pi * 1.2).apply_transform(
+                 trimesh.transformations.rotation_matrix(np.pi, [0, 0, 1], [-radius, 0, z])), 2)]
+    if rng.random() < 0.7:  # lid with a knob
+        parts.append(Part(rod([0, 0, 2 * z - 0.02], [0, 0, 2 * z + 0.03], radius * 0.45), 3))
+        parts.append(Part(ball(0.05, [0, 0, 2 * z + 0.07]), 4))
+    return parts
+
+
+def build_hammer(rng: Rng) -> list[Part]:
+    handle_len, head_len, head_w = rng.uniform(0.7, 1.1), rng.uniform(0.25, 0.4), rng.uniform(0.06, 0.1)
+    parts = [Part(rod([0, 0, 0], [0, 0, handle_len], rng.uniform(0.025, 0.04)), 0),
+             Part(box([head_len, head_w, head_w], [head_len * 0.1, 0, handle_len]), 1),
+             Part(rod([head_len * 0.6, 0, handle_len], [head_len * 0.75, 0, handle_len], head_w * 0.6), 2)]
+    if rng.random() < 0.6:  # a claw on the back
+        parts.append(Part(rotated(box([head_len * 0.4, head_w * 0.5, head_w * 0.3],
+                                      [-head_len * 0.5, 0, handle_len - 0.03]),
+                                  0.5, [0, 1, 0], [-head_len * 0.4, 0, handle_len]), 3))
+    parts.append(Part(rod([0, 0, 0], [0, 0, handle_len * 0.3], 0.045), 4))  # grip
+    return parts
+
+
+def build_guitar(rng: Rng) -> list[Part]:
+    lower, upper, neck_len = rng.uniform(0.2, 0.3), rng.uniform(0.14, 0.22), rng.uniform(0.5, 0.8)
+    thick = rng.uniform(0.06, 0.1)
+    parts = [Part(ball(lower, [0, 0, 0], (1, 1, thick / lower)), 0),
+             Part(ball(upper, [lower + upper * 0.6, 0, 0], (1, 1, thick / upper)), 0),
+             Part(box([neck_len, 0.06, 0.03], [lower + upper + neck_len / 2, 0, thick * 0.5]), 1),
+             Part(box([0.14, 0.09, 0.03], [lower + upper + neck_len + 0.07, 0.02, thick * 0.5]), 2),
+             Part(box([0.05, lower * 0.8, 0.02], [-lower * 0.45, 0, thick]), 3)]
+    if rng.random() < 0.6:  # sound hole ring
+        parts.append(Part(ring(upper * 0.4, 0.015, [lower * 0.6, 0, thick]), 4))
+    return parts
+
+
+def build_desk_fan(rng: Rng) -> list[Part]:
+    base_r, pole_h, blade_len = rng.uniform(0.15, 0.25), rng.uniform(0.4, 0.7), rng.uniform(0.2, 0.35)
+    tilt = rng.uniform(0.0, 0.4)
+    blades = int(rng.integers(3, 6))
+    hub = np.array([0.05, 0, pole_h])
+    parts = [Part(box([base_r * 2.2, base_r * 1.6, 0.05], [0, 0, 0.025]), 0),
+             Part(rod([0, 0, 0.05], [0, 0, pole_h], 0.025), 1),
+             Part(rod([-0.1, 0, pole_h], [0.05, 0, pole_h], 0.07), 2)]
+    for i in range(blades):
+        angle = 2 * np.pi * i / blades
+        blade = box([0.015, blade_len, 0.07], [0.07, blade_len / 2, 0])
+        blade = rotated(blade, 0.3, [0, 1, 0], [0.07, 0, 0])
+        blade = rotated(blade, angle, [1, 0, 0])
+        blade.apply_translation(hub)
+        parts.append(Part(blade, 3 if i == 0 else 4))  # one blade differs: breaks the n-fold turn
+    if rng.random() < 0.5:  # guard ring
+        parts.append(Part(ring(blade_len * 1.1, 0.01, hub + [0.1, 0, 0], axis=(1, 0, 0)), 1))
+    for part in parts[1:]:
+        rotated(part.mesh, -tilt, [0, 1, 0], [0, 0, pole_h * 0.5])
+    return parts
+
+
+CATEGORIES: dict[str, Callable[[Rng], list[Part]]] = {
+    "airplane": build_airplane, "bench": build_bench, "car": build_car, "chair": build_chair,
+    "desk_fan": build_desk_fan, "guitar": build_guitar, "hammer": build_hammer, "lamp": build_lamp,
+    "mug": build_mug, "shelf": build_shelf, "table": build_table, "teapot": build_teapot,
+}
+
+
+# --- appearance ----------------------------------------------------------------------------
+
+def palette(rng: Rng, size: int = 6) -> np.ndarray:
+    """``size`` distinct RGB colours in [0, 1]: hues spread by the golden ratio."""
+    hue0 = rng.random()
+    colours = []
+    for i in range(size):
+        hue = (hue0 + i * 0.618034) % 1.0
+        colours.append(colorsys.hsv_to_rgb(hue, rng.uniform(0.45, 0.9), rng.uniform(0.55, 0.95)))
+    return np.asarray(colours)
+
+
+def vertex_colours(vertices: np.ndarray, base: np.ndarray, pattern: dict) -> np.ndarray:
+    """RGBA uint8 per vertex: base colour x two gradients x stripes (all in object space)."""
+    shade = 0.6 + 0.4 * (vertices @ pattern["shade_dir"] + 0.5)       # (V,) in [0.4, 1]
+    tint = np.clip(vertices @ pattern["tint_dir"] + 0.5, 0, 1)[:, None]  # (V, 1)
+    stripes = 0.85 + 0.15 * np.sign(np.sin(2 * np.pi * pattern["stripe_freq"] * (vertices @ pattern["stripe_dir"])))
+    rgb = (base[None] * (1 - 0.35 * tint) + pattern["tint"][None] * 0.35 * tint) * (shade * stripes)[:, None]
+    rgba = np.concatenate([np.clip(rgb, 0, 1) * 255, np.full((len(vertices), 1), 255.0)], axis=1)
+    return np.round(rgba).astype(np.uint8)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def make_object(category: str, seed: int, object_id: str) -> trimesh.Trimesh:
+    """Build, normalise (bbox centre at the origin, longest side 1) and colour one object."""
+    rng = object_rng(seed, object_id)
+    parts = CATEGORIES[category](rng)
+    lo = np.min([p.mesh.bounds[0] for p in parts], axis=0)
+    hi = np.max([p.mesh.bounds[1] for p in parts], axis=0)
+    centre, scale = (lo + hi) / 2, 1.0 / float(np.max(hi - lo))
+    colours = palette(rng)
+    shade_dir = _unit(rng.normal(size=3))
+    tint_dir = _unit(np.cross(shade_dir, _unit(rng.normal(size=3))))  # never parallel to shade_dir
+    pattern = {"shade_dir": shade_dir, "tint_dir": tint_dir, "tint": np.asarray(colorsys.hsv_to_rgb(rng.random(), 0.8, 1.0)),
+               "stripe_dir": _unit(rng.normal(size=3)), "stripe_freq": rng.uniform(4, 8)}
+    meshes = []
+    for part in parts:
+        vertices = (part.mesh.vertices - centre) * scale
+        vertices, faces = trimesh.remesh.subdivide_to_size(vertices, part.mesh.faces, max_edge=MAX_EDGE)
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=vertex_colours(
+            vertices, colours[part.colour_slot % len(colours)], pattern))
+        meshes.append(mesh)
+    return trimesh.util.concatenate(meshes)

@@ -1,0 +1,114 @@
+"""Typed configuration of the SAC-Pose model and its losses.
+
+Two frozen dataclasses, `ModelConfig` and `LossConfig`; every field has a default and its
+numeric bounds in `metadata` (checked by the pipeline's generic params validator). Cross-field
+invariants are checked here in `__post_init__`.
+
+Presets are data over one builder (timm style): `PRESETS[name]` holds the fields a preset
+changes and `model_preset(name, **overrides)` builds the config. `default` is small enough to
+train on 2 CPU cores; `croco_vitb` has the shapes of CroCo v2 ViT-B/16 (768 dim, 12 layers,
+12 heads, 224 px), the backbone the paper fine-tunes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal, Optional
+
+
+def _f(default, lo=None, hi=None, help: str = ""):
+    """A dataclass field with bounds and help text in its metadata."""
+    meta = {"help": help}
+    if lo is not None:
+        meta["min"] = lo
+    if hi is not None:
+        meta["max"] = hi
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    # --- backbone (ViT, patch 16, 2D RoPE) -------------------------------------------------
+    image_size: int = _f(64, 32, 1024, "square input size in pixels (multiple of patch_size)")
+    patch_size: int = _f(16, 4, 32, "ViT patch size (power of two: the decoder upsamples by it)")
+    embed_dim: int = _f(128, 16, 2048, "token width C, shared by all modules")
+    depth: int = _f(4, 1, 48, "backbone transformer blocks")
+    num_heads: int = _f(4, 1, 32, "backbone attention heads")
+    mlp_ratio: float = _f(4.0, 1.0, 8.0, "hidden width of every MLP / embed_dim")
+    rope_base: float = _f(100.0, 1.0, 1e5, "RoPE frequency base (CroCo v2 uses RoPE100)")
+    backbone_weights: Optional[str] = _f(None, help="local CroCo checkpoint for the backbone; None = random init")
+    # --- feature interaction (self-attn, cross-attn, MLP; shared by both images) -----------
+    interaction_depth: int = _f(3, 0, 12, "feature interaction blocks L")
+    interaction_heads: int = _f(4, 1, 32, "feature interaction attention heads")
+    # --- structure-aware keypoint extraction ----------------------------------------------
+    keypoints: Literal["learned", "dense", "random"] = _f(
+        "learned", help="learned queries (paper) | every patch (ablation 'dense') | random points (ablation)")
+    n_kpt: int = _f(48, 1, 1024, "number of keypoints N_kpt (ignored for keypoints=dense)")
+    keypoint_depth: int = _f(4, 1, 12, "keypoint blocks (cross-attn to patches, self-attn, FFN)")
+    keypoint_heads: int = _f(4, 1, 32, "keypoint attention heads")
+    keypoint_tau: float = _f(0.1, 1e-3, 10.0, "temperature of the cosine-similarity heatmap softmax")
+    # --- reconstruction decoder f(X, F) ----------------------------------------------------
+    splat_sigma: float = _f(0.15, 1e-3, 1.0, "Gaussian splat sigma in [0, 1] image units")
+    decoder_dim: int = _f(64, 8, 1024, "channels of the first upsampling stage (halved per stage, min 16)")
+    # --- structure-aware correspondence estimation ----------------------------------------
+    correspondence_depth: int = _f(4, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
+    correspondence_heads: int = _f(4, 1, 32, "correspondence attention heads")
+    self_attention: bool = _f(True, help="self-attention among query keypoints (ablation 'w/o Self')")
+    cross_attention: bool = _f(True, help="cross-attention to reference keypoints (ablation 'w/o Cross')")
+    # --- heads and pose --------------------------------------------------------------------
+    regression: Literal["correspondence", "dense", "global"] = _f(
+        "correspondence",
+        help="3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature")
+    confidence: bool = _f(True, help="predict per-keypoint confidence c (False: c = 1, ablation)")
+    pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size:
+            raise ValueError(f"model.image_size={self.image_size} must be a multiple of "
+                             f"model.patch_size={self.patch_size}")
+        if self.patch_size & (self.patch_size - 1):
+            raise ValueError(f"model.patch_size={self.patch_size} must be a power of two")
+        for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
+            heads = getattr(self, key)
+            if self.embed_dim % heads or (self.embed_dim // heads) % 4:
+                raise ValueError(f"model.embed_dim={self.embed_dim} / model.{key}={heads} must give a "
+                                 f"head dim divisible by 4 (2D RoPE rotates pairs in a y half and an x half)")
+
+    @property
+    def grid_size(self) -> int:
+        """Patches per image side."""
+        return self.image_size // self.patch_size
+
+    @property
+    def num_keypoints(self) -> int:
+        """Keypoints actually used: every patch for keypoints=dense, else n_kpt."""
+        return self.grid_size ** 2 if self.keypoints == "dense" else self.n_kpt
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + pts_weight L_pts."""
+    pts_weight: float = _f(1.0, 0.0, 1e3, "weight of L_pts (3D keypoint loss)")
+    rec_weight: float = _f(1.0, 0.0, 1e3, "weight of L_rec (reconstruction, per image)")
+    rot_weight: float = _f(2.0, 0.0, 1e3, "weight of L_rot (L1 on 6D)")
+    mask_weight: float = _f(10.0, 0.0, 1e3, "weight of L_mask (BCE); 0 = ablation without mask loss")
+    alpha: float = _f(0.3, 0.0, 10.0, "confidence regulariser alpha in c e - alpha log c")
+    rec_pixel_weight: float = _f(5.0, 0.0, 1e3, "lambda_1: masked pixel MSE inside L_rec")
+    rec_perceptual_weight: float = _f(1.0, 0.0, 1e3, "lambda_2: VGG19 perceptual term inside L_rec")
+    vgg_weights: Optional[str] = _f(None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
+
+
+# Named presets: the fields each one changes from ModelConfig's defaults.
+PRESETS: dict[str, dict[str, object]] = {
+    "default": dict(image_size=64, embed_dim=128, depth=4, num_heads=4, interaction_heads=4,
+                    keypoint_heads=4, correspondence_heads=4, decoder_dim=64),
+    "croco_vitb": dict(image_size=224, embed_dim=768, depth=12, num_heads=12, interaction_heads=8,
+                       keypoint_heads=4, correspondence_heads=8, decoder_dim=256),
+}
+
+
+def model_preset(name: str, **overrides) -> ModelConfig:
+    """ModelConfig of a named preset, with optional field overrides (unknown fields raise)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; allowed: {sorted(PRESETS)}")
+    return replace(ModelConfig(), **{**PRESETS[name], **overrides})

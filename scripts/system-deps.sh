@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Install the Debian packages the renderers need, only when some are missing.
+# pyrender needs EGL + Mesa's software rasteriser; bpy needs X11/GL client libraries even
+# headless (without EGL its Workbench engine segfaults instead of raising).
+set -euo pipefail
+packages=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
+          libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxcb1 libsm6 libxxf86vm1)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+[ ${#missing[@]} -eq 0 ] && exit 0
+echo "installing system packages: ${missing[*]}"
+if [ "$(id -u)" -ne 0 ]; then
+  echo "error: missing ${missing[*]}; run as root or: sudo apt-get install ${missing[*]}" >&2
+  exit 1
+fi
+export DEBIAN_FRONTEND=noninteractive
+apt-get update -qq
+apt-get install -y -qq --no-install-recommends "${missing[@]}"

@@ -1,0 +1,121 @@
+"""The embedded procedural set: real categories, normalised, asymmetric, deterministic."""
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from pipeline import procedural
+from pipeline.meshsets import build_index, load_normalized_mesh
+from pipeline.params import MeshesConfig
+
+
+def test_at_least_twelve_categories_with_varied_objects():
+    assert len(procedural.CATEGORIES) >= 12
+    for category in procedural.CATEGORIES:
+        extents = np.array([procedural.make_object(category, 0, f"{category}_{i:04d}").extents for i in range(4)])
+        # objects of one category differ in proportion (the parametric family is not a constant)
+        assert np.ptp(extents / extents.max(axis=1, keepdims=True), axis=0).max() > 0.02, category
+
+
+def test_objects_are_normalised_and_coloured():
+    for category in procedural.CATEGORIES:
+        mesh = procedural.make_object(category, 3, f"{category}_0001")
+        lo, hi = mesh.bounds
+        assert np.allclose((lo + hi) / 2, 0, atol=1e-9), category
+        assert np.isclose(np.max(hi - lo), 1.0), category
+        colours = mesh.visual.vertex_colors[:, :3]
+        assert len(np.unique(colours // 32, axis=0)) >= 4, f"{category}: too few distinct colours"
+
+
+def _coloured_cloud(mesh, seed, n=5000):
+    points, _, colours = trimesh.sample.sample_surface(mesh, n, sample_color=True, seed=seed)
+    return np.concatenate([points, colours[:, :3] / 255.0 * 0.5], axis=1)  # (n, 6)
+
+
+def symmetry_ratio(mesh) -> float:
+    """Smallest mismatch under 90/180 deg turns about the principal axes, over the sampling floor.
+
+    About 1 for a surface that maps onto itself; clearly above 1 when no such turn exists.
+    """
+    reference, probe = _coloured_cloud(mesh, 1), _coloured_cloud(mesh, 2)
+    tree = cKDTree(reference)
+    floor = tree.query(probe)[0].mean()
+    centre = reference[:, :3].mean(axis=0)
+    _, _, axes = np.linalg.svd(reference[:, :3] - centre, full_matrices=False)
+    worst = np.inf
+    for axis in axes:
+        for degrees in (90, 180):
+            turn = trimesh.transformations.rotation_matrix(np.radians(degrees), axis)[:3, :3]
+            moved = probe.copy()
+            moved[:, :3] = (probe[:, :3] - centre) @ turn.T + centre
+            worst = min(worst, tree.query(moved)[0].mean() / floor)
+    return worst
+
+
+def test_symmetry_check_detects_a_symmetric_object():
+    plain_box = trimesh.creation.box(extents=[1.0, 0.6, 0.3])
+    plain_box.visual.vertex_colors = [200, 50, 50, 255]
+    assert symmetry_ratio(plain_box) < 1.5
+
+
+@pytest.mark.parametrize("category", sorted(procedural.CATEGORIES))
+def test_no_rotational_symmetry_in_shape_and_appearance(category):
+    for i in range(2):
+        mesh = procedural.make_object(category, 0, f"{category}_{i:04d}")
+        assert symmetry_ratio(mesh) > 2.0, f"{category}_{i:04d} maps onto itself under a turn"
+
+
+def test_object_does_not_depend_on_other_objects():
+    a = procedural.make_object("mug", 5, "mug_0007")
+    b = procedural.make_object("mug", 5, "mug_0007")
+    c = procedural.make_object("mug", 6, "mug_0007")
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.visual.vertex_colors, b.visual.vertex_colors)
+    assert not np.array_equal(a.vertices, c.vertices) or not np.array_equal(a.visual.vertex_colors, c.visual.vertex_colors)
+
+
+def test_build_index_writes_glbs_that_load_back(tmp_path):
+    config = MeshesConfig(objects_per_category=2, categories=("mug", "car"))
+    rows = build_index(config, tmp_path / "meshes").to_pylist()
+    assert [r["object_id"] for r in rows] == ["car_0000", "car_0001", "mug_0000", "mug_0001"]
+    for row in rows:
+        mesh = load_normalized_mesh(row["mesh_path"], row["transform"])
+        assert row["status"] == "ok" and len(mesh.faces) == row["n_faces"]
+        assert np.isclose(np.max(mesh.extents), 1.0)
+        assert mesh.visual.kind == "vertex"
+
+
+def test_unknown_procedural_category_lists_the_available_ones(tmp_path):
+    from pipeline.meshsets import MeshSetError
+    with pytest.raises(MeshSetError, match="unknown procedural categories spaceship; available: airplane"):
+        build_index(MeshesConfig(categories=("spaceship",)), tmp_path)
+
+
+def _run_stage(workdir, repo_root, params_text):
+    (workdir / "params.yaml").write_text(params_text)
+    env_path = f"{repo_root}"
+    result = subprocess.run([sys.executable, "-m", "pipeline.meshes"], cwd=workdir, capture_output=True, text=True,
+                            env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
+    assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
+    params = "meshes:\n  objects_per_category: 3\n  seed: 1\n"
+    outputs = []
+    for name in ("a", "b"):
+        workdir = tmp_path / name
+        workdir.mkdir()
+        result = _run_stage(workdir, repo_root, params)
+        assert "0 of 36 objects rejected" in result.stderr
+        files = sorted(p.relative_to(workdir) for p in (workdir / "data" / "meshes").rglob("*") if p.is_file())
+        outputs.append({f: (workdir / f).read_bytes() for f in files})
+    assert outputs[0].keys() == outputs[1].keys()
+    assert all(outputs[0][f] == outputs[1][f] for f in outputs[0]), "same params must give the same bytes"
+    table = pq.read_table(tmp_path / "a" / "data" / "meshes" / "index.parquet")
+    categories = table.column("category").to_pylist()
+    assert len(set(categories)) == len(procedural.CATEGORIES)
+    assert all(categories.count(c) == 3 for c in set(categories))

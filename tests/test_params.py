@@ -1,0 +1,75 @@
+"""The parameter contract: params.yaml -> typed frozen dataclasses, with errors that teach."""
+import dataclasses
+
+import pytest
+import yaml
+
+from pipeline.config import to_mapping
+from pipeline.params import Params, ParamsError, load_params, parse_params, section_digest
+
+
+def test_repository_params_load_and_name_every_setting(repo_root):
+    params = load_params(repo_root / "params.yaml")
+    written = yaml.safe_load((repo_root / "params.yaml").read_text())
+
+    def missing(full, given, prefix=""):
+        out = []
+        for key, value in full.items():
+            if key not in given:
+                out.append(prefix + key)
+            elif isinstance(value, dict):
+                out += missing(value, given[key], f"{prefix}{key}.")
+        return out
+
+    # params.yaml is the single source of every setting: no field silently takes a code default
+    assert missing(to_mapping(params), written) == []
+
+
+def test_sections_are_frozen_dataclasses(repo_root):
+    params = load_params(repo_root / "params.yaml")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        params.render.image_size = 3  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"render": {"backend": "blendr"}}, "render.backend: 'blendr' is not one of pyrender, blender"),
+    ({"renderr": {}}, "params: unknown key(s) renderr; known keys are"),
+    ({"meshes": {"objects_per_category": "many"}}, "meshes.objects_per_category: 'many' is not an integer"),
+    ({"meshes": {"objects_per_category": 0}}, "meshes.objects_per_category: 0 is below the minimum 1"),
+    ({"split": {"val_fraction": 1.5}}, "split.val_fraction: 1.5 is above the maximum 0.9"),
+    ({"train": {"deterministic": "yes"}}, "train.deterministic: 'yes' is not a boolean"),
+    ({"meshes": {"seeed": 1}}, "meshes: unknown key(s) seeed; known keys are"),
+    ({"render": {"radius_range": [1.5]}}, "render.radius_range: [1.5] must have 2 items"),
+    ({"meshes": {"categories": "mug"}}, "meshes.categories: 'mug' is not a list"),
+])
+def test_bad_values_are_named_with_what_is_allowed(data, message):
+    with pytest.raises(ParamsError) as err:
+        parse_params(data, "params.yaml")
+    assert message in str(err.value)
+    assert str(err.value).startswith("params.yaml: ")
+
+
+def test_ints_are_accepted_for_floats_and_tuples_are_built():
+    params = parse_params({"split": {"val_fraction": 0, "test_categories": ["mug", "car"]}})
+    assert params.split.val_fraction == 0.0 and isinstance(params.split.val_fraction, float)
+    assert params.split.test_categories == ("mug", "car")
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ParamsError, match="params file not found"):
+        load_params(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("meshes: [unclosed\n")
+    with pytest.raises(ParamsError, match="bad.yaml: not valid YAML"):
+        load_params(bad)
+    listy = tmp_path / "list.yaml"
+    listy.write_text("- 1\n- 2\n")
+    with pytest.raises(ParamsError, match="top level must be a mapping"):
+        load_params(listy)
+
+
+def test_section_digest_is_stable_and_sensitive():
+    a, b = Params(), parse_params({"meshes": {"seed": 1}})
+    assert section_digest(a.meshes) == section_digest(Params().meshes)
+    assert section_digest(a.meshes) != section_digest(b.meshes)
+    assert section_digest(a.render) == section_digest(b.render)
