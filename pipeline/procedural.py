@@ -70,17 +70,18 @@ def cone(radius: float, height: float, base_centre, flip: bool = False) -> trime
     return mesh
 
 
-def ring(major: float, minor: float, centre, axis=(0, 0, 1), arc: float = 2 * np.pi) -> trimesh.Trimesh:
-    """A torus (or a part of one, ``arc`` radians) around ``axis``."""
+def ring(major: float, minor: float, centre, axis=(0, 0, 1), arc: float = 2 * np.pi, facing=None) -> trimesh.Trimesh:
+    """A torus around ``axis``, or the ``arc`` radians of it centred on direction ``facing``."""
     mesh = trimesh.creation.torus(major_radius=major, minor_radius=minor, major_sections=SECTIONS,
                                   minor_sections=10)
+    mesh.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], axis))
     if arc < 2 * np.pi - 1e-6:
-        angles = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
+        facing = np.asarray(facing, dtype=float)
+        side = np.cross(np.asarray(axis, dtype=float), facing)
+        angles = np.arctan2(mesh.vertices @ side, mesh.vertices @ facing)
         keep = np.all(np.abs(angles[mesh.faces]) <= arc / 2, axis=1)
         mesh.update_faces(keep)
         mesh.remove_unreferenced_vertices()
-    align = trimesh.geometry.align_vectors([0, 0, 1], axis)
-    mesh.apply_transform(align)
     mesh.apply_translation(centre)
     return mesh
 
@@ -94,10 +95,10 @@ def rotated(mesh: trimesh.Trimesh, angle: float, axis, point=(0, 0, 0)) -> trime
 
 def build_mug(rng: Rng) -> list[Part]:
     radius, height = rng.uniform(0.28, 0.45), rng.uniform(0.55, 1.0)
-    handle_size, handle_thickness = rng.uniform(0.18, 0.32) * height, rng.uniform(0.03, 0.06)
+    handle_size, handle_thickness = rng.uniform(0.16, 0.26), rng.uniform(0.035, 0.06)
     parts = [Part(rod([0, 0, 0], [0, 0, height], radius), 0),
-             Part(ring(handle_size, handle_thickness, [radius, 0, height * rng.uniform(0.4, 0.6)],
-                       axis=(0, 1, 0), arc=np.pi * 1.1), 1)]
+             Part(ring(handle_size, handle_thickness, [radius * 0.97, 0, height * rng.uniform(0.4, 0.6)],
+                       axis=(0, 1, 0), arc=np.pi, facing=(1, 0, 0)), 1)]
     if rng.random() < 0.5:  # a coloured band
         z = height * rng.uniform(0.2, 0.8)
         parts.append(Part(rod([0, 0, z], [0, 0, z + height * 0.12], radius * 1.03), 2))
@@ -212,8 +213,7 @@ def build_teapot(rng: Rng) -> list[Part]:
     z = radius * squash
     parts = [Part(ball(radius, [0, 0, z], (1, 1, squash)), 0),
              Part(rod([radius * 0.8, 0, z * 0.8], [radius + spout_len, 0, z * 1.5], 0.04), 1),
-             Part(ring(handle, 0.03, [-radius, 0, z], axis=(0, 1, 0), arc=np.pi * 1.2).apply_transform(
-                 trimesh.transformations.rotation_matrix(np.pi, [0, 0, 1], [-radius, 0, z])), 2)]
+             Part(ring(handle, 0.03, [-radius * 0.9, 0, z], axis=(0, 1, 0), arc=np.pi * 1.1, facing=(-1, 0, 0)), 2)]
     if rng.random() < 0.7:  # lid with a knob
         parts.append(Part(rod([0, 0, 2 * z - 0.02], [0, 0, 2 * z + 0.03], radius * 0.45), 3))
         parts.append(Part(ball(0.05, [0, 0, 2 * z + 0.07]), 4))
