@@ -87,12 +87,21 @@ loss:
 train:
   seed: 0
   epochs: 10
-  batch_size: 16
+  batch_size: 16  # pairs per step per process
+  optimizer: adamw
   lr: 0.0003
   weight_decay: 0.05
-  workers: 2
+  schedule: cosine
+  warmup_steps: 50
+  step_epochs: 200
+  step_gamma: 0.1
+  grad_clip: 1.0  # max gradient norm; 0 = off
+  workers: 2  # DataLoader workers
   device: auto
-  deterministic: true
+  amp: false  # bfloat16 autocast on CUDA
+  deterministic: true  # deterministic torch algorithms
+  log_every_steps: 10
+  max_steps: 0  # stop after this many steps; 0 = all epochs
 
 evaluate:
   thresholds_deg: [15.0, 30.0]

@@ -17,6 +17,7 @@ import yaml
 from pipeline.config import ParamsError, from_mapping, to_mapping
 from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
+from sacpose.training import TrainConfig
 
 __all__ = ["Params", "ParamsError", "load_params", "section_digest"]
 
@@ -60,20 +61,6 @@ class PackConfig:
     shard_mb: float = field(default=64.0, metadata={"min": 0.01})
     # Optional folder of background images for the fixed test-time perturbation.
     background_dir: str | None = None
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings of the train stage."""
-
-    seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=10, metadata={"min": 1})
-    batch_size: int = field(default=16, metadata={"min": 1})
-    lr: float = field(default=3e-4, metadata={"min": 0.0})
-    weight_decay: float = field(default=0.05, metadata={"min": 0.0})
-    workers: int = field(default=2, metadata={"min": 0})
-    device: str = "auto"
-    deterministic: bool = True
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,258 @@
+"""The training loop: optimiser, schedule, logging, checkpoints, resume, DDP, NaN guard.
+
+The loop is model-agnostic over batches in the loader contract (``query``, ``ref``,
+``query_mask``, ``ref_mask``, ``dR``, ``pair_id``); the model supplies ``compute_losses``.
+Resume is at epoch granularity: ``checkpoints/last.pt`` holds model, optimiser, schedule
+and the epoch it finished, and epoch ``e``'s sample order and augmentations derive from
+(seed, e) alone, so a resumed run replays exactly what an uninterrupted one would.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from .geometry import angular_error_deg
+from .metrics import summarise_errors
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
+
+    seed: int = field(default=0, metadata={"min": 0})
+    epochs: int = field(default=10, metadata={"min": 1, "max": 100_000})
+    batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
+    optimizer: Literal["adamw", "adam"] = "adamw"
+    lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})
+    weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
+    # cosine: linear warm-up then cosine to 0; step: x step_gamma every step_epochs (the paper's schedule)
+    schedule: Literal["cosine", "step", "constant"] = "cosine"
+    warmup_steps: int = field(default=50, metadata={"min": 0})
+    step_epochs: int = field(default=200, metadata={"min": 1})
+    step_gamma: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
+    grad_clip: float = field(default=1.0, metadata={"min": 0.0, "help": "max gradient norm; 0 = off"})
+    workers: int = field(default=2, metadata={"min": 0, "max": 64, "help": "DataLoader workers"})
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
+    deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
+    log_every_steps: int = field(default=10, metadata={"min": 1})
+    max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})
+
+
+class NonFiniteLoss(RuntimeError):
+    """Raised when a loss is NaN or infinite, with what is needed to reproduce it."""
+
+
+# --- environment ---------------------------------------------------------------------------
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("train.device: 'cuda' requested but torch.cuda.is_available() is False")
+    return torch.device(name)
+
+
+def distributed_context() -> tuple[int, int]:
+    """(rank, world_size); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def seed_everything(seed: int, deterministic: bool) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    if deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+
+# --- optimisation --------------------------------------------------------------------------
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    # No weight decay on norms, biases and learned embeddings (1-D or explicitly positional).
+    decay, no_decay = [], []
+    for name, param in model.named_parameters():
+        if param.requires_grad:
+            (no_decay if param.ndim <= 1 or "embed" in name or "query" in name else decay).append(param)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(groups, lr=cfg.lr)
+    return torch.optim.AdamW(groups, lr=cfg.lr)
+
+
+def make_schedule(optimizer, cfg: TrainConfig, steps_per_epoch: int) -> torch.optim.lr_scheduler.LambdaLR:
+    total = max(1, cfg.epochs * steps_per_epoch if not cfg.max_steps else min(cfg.max_steps, cfg.epochs * steps_per_epoch))
+
+    def factor(step: int) -> float:
+        warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+        if cfg.schedule == "cosine":
+            return warm * 0.5 * (1 + math.cos(math.pi * min(step, total) / total))
+        if cfg.schedule == "step":
+            return warm * cfg.step_gamma ** (step // (cfg.step_epochs * steps_per_epoch))
+        return warm
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+# --- checkpoints ---------------------------------------------------------------------------
+
+def save_checkpoint(path: Path, **state) -> None:
+    """Atomic save: a kill mid-write leaves the previous checkpoint intact."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, fingerprint: str) -> dict | None:
+    """The checkpoint at ``path`` if it was written by a run with the same ``fingerprint``."""
+    if not path.is_file():
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if state.get("fingerprint") != fingerprint:
+        log.warning("ignoring %s: written by a run with other params or data", path)
+        return None
+    return state
+
+
+# --- the loop ------------------------------------------------------------------------------
+
+class LossModule(torch.nn.Module):
+    """``forward(batch) -> losses``: the unit DistributedDataParallel wraps."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        return self.model.compute_losses(batch)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict) -> None:
+    if torch.isfinite(losses["loss"]).item():
+        return
+    terms = {k: float(v.detach()) for k, v in losses.items()}
+    ids = batch.get("pair_id")
+    ids = ids.tolist() if torch.is_tensor(ids) else ids
+    raise NonFiniteLoss(f"non-finite loss at step {step}: terms {terms}; batch pair_id {ids}")
+
+
+@torch.no_grad()
+def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torch.device) -> dict[str, np.ndarray]:
+    """Per-pair predictions on ``loader``: errors (deg), gt angles (deg), dR_pred, confidence."""
+    module = model.module if hasattr(model, "module") else model
+    was_training = module.training
+    module.eval()
+    parts: dict[str, list] = {"error_deg": [], "gt_angle_deg": [], "dR_pred": [], "confidence": [], "pair_id": []}
+    for batch in loader:
+        batch = to_device(batch, device)
+        out = module(batch["query"], batch["ref"], symmetric=False, reconstruct=False)
+        dR_gt = batch["dR"].to(out["dR"].dtype)
+        eye = torch.eye(3, dtype=dR_gt.dtype, device=dR_gt.device).expand_as(dR_gt)
+        parts["error_deg"].append(angular_error_deg(dR_gt, out["dR"]).cpu())
+        parts["gt_angle_deg"].append(angular_error_deg(eye, dR_gt).cpu())
+        parts["dR_pred"].append(out["dR"].cpu())
+        conf = out.get("confidence")
+        parts["confidence"].append(conf.mean(-1).cpu() if conf is not None else torch.full((len(dR_gt),), float("nan")))
+        parts["pair_id"].append(torch.as_tensor(batch["pair_id"]).cpu())
+    module.train(was_training)
+    if not parts["error_deg"]:
+        return {k: np.zeros((0,)) for k in parts}
+    return {k: torch.cat(v).double().numpy() if k != "pair_id" else torch.cat(v).numpy() for k, v in parts.items()}
+
+
+def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Path, fingerprint: str,
+          val_loader=None, live=None, on_epoch: Callable[[int, dict], None] | None = None) -> torch.nn.Module:
+    """Train ``model`` for ``cfg.epochs``; resumes from ``checkpoint`` when it matches ``fingerprint``.
+
+    ``live`` is a dvclive.Live (rank 0 only) or None. Returns the trained (unwrapped) model.
+    """
+    rank, world = distributed_context()
+    device = resolve_device(cfg.device)
+    model.to(device)
+    net: torch.nn.Module = LossModule(model)
+    if world > 1:  # DDP hooks forward(): route the whole loss through it so gradients all-reduce
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = make_optimizer(model, cfg)
+    steps_per_epoch = len(train_loader)
+    schedule = make_schedule(optimizer, cfg, steps_per_epoch)
+    start_epoch, step = 0, 0
+    state = load_checkpoint(checkpoint, fingerprint)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        start_epoch, step = state["epoch"] + 1, state["step"]
+        log.info("resuming from %s after epoch %d (step %d)", checkpoint, state["epoch"], step)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda")
+    total_steps = cfg.epochs * steps_per_epoch if not cfg.max_steps else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=rank != 0 or None)
+    for epoch in range(start_epoch, cfg.epochs):
+        if cfg.max_steps and step >= cfg.max_steps:
+            break
+        for owner in (train_loader.dataset, getattr(train_loader, "sampler", None)):
+            if hasattr(owner, "set_epoch"):
+                owner.set_epoch(epoch)
+        net.train()
+        seen, tick = 0, time.perf_counter()
+        for batch in train_loader:
+            batch = to_device(batch, device)
+            with autocast:
+                losses = net(batch)
+            check_finite(losses, step, batch)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            schedule.step()
+            step += 1
+            seen += len(batch["dR"])
+            bar.update(1)
+            if live is not None and step % cfg.log_every_steps == 0:
+                elapsed = time.perf_counter() - tick
+                for name, value in losses.items():
+                    live.log_metric(f"train/{name}", float(value.detach()))
+                live.log_metric("train/lr", optimizer.param_groups[0]["lr"])
+                live.log_metric("train/pairs_per_s", seen * world / max(elapsed, 1e-9))
+                live.next_step()
+                bar.set_postfix(loss=f"{float(losses['loss']):.3f}", pairs_s=f"{seen * world / max(elapsed, 1e-9):.0f}")
+            if cfg.max_steps and step >= cfg.max_steps:
+                break
+        summary = {}
+        if val_loader is not None and rank == 0:
+            result = rotation_errors(model, val_loader, device)
+            summary = summarise_errors(result["error_deg"])
+            if live is not None:
+                for key in ("mae_deg", "acc15", "acc30"):
+                    if summary[key] is not None:
+                        live.log_metric(f"val/{key}", summary[key], plot=True)
+            log.info("epoch %d: val %s", epoch, summary)
+        if rank == 0:
+            save_checkpoint(checkpoint, model=model.state_dict(), optimizer=optimizer.state_dict(),
+                            schedule=schedule.state_dict(), epoch=epoch, step=step, fingerprint=fingerprint)
+        if on_epoch is not None and rank == 0:
+            on_epoch(epoch, summary)
+        if world > 1:
+            dist.barrier()
+    bar.close()
+    return model

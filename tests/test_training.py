@@ -1,0 +1,121 @@
+"""The training loop: resume equals an uninterrupted run, NaN guard, DDP on 2 CPU processes."""
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from torch.utils.data import DataLoader, Dataset
+
+from sacpose.config import LossConfig, ModelConfig
+from sacpose.model import SACPose
+from sacpose.training import NonFiniteLoss, TrainConfig, train
+
+TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
+                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
+                   decoder_dim=16)
+
+
+class RandomPairs(Dataset):
+    """Seeded random pairs; the order changes per epoch from (seed, epoch) like the real loader."""
+
+    def __init__(self, n=8, size=32, rank=0, world=1):
+        self.n, self.size, self.rank, self.world, self.epoch = n, size, rank, world, 0
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+    def __len__(self):
+        return self.n // self.world
+
+    def __getitem__(self, i):
+        order = torch.randperm(self.n, generator=torch.Generator().manual_seed(100 + self.epoch))
+        index = int(order[i * self.world + self.rank])
+        g = torch.Generator().manual_seed(index)
+        s = self.size
+        q, r = torch.rand(3, s, s, generator=g), torch.rand(3, s, s, generator=g)
+        angle = torch.rand(1, generator=g).item()
+        c, si = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+        dR = torch.tensor([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+        mask = torch.zeros(1, s, s)
+        mask[:, 4:-4, 4:-4] = 1
+        return {"query": q, "ref": r, "query_mask": mask, "ref_mask": mask, "dR": dR, "pair_id": index}
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return SACPose(TINY, LossConfig())
+
+
+def _cfg(**kw):
+    return TrainConfig(**{"epochs": 2, "batch_size": 4, "lr": 1e-3, "warmup_steps": 0, "workers": 0,
+                          "device": "cpu", **kw})
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_resume_after_interruption_equals_uninterrupted_run(tmp_path):
+    loader = DataLoader(RandomPairs(), batch_size=4)
+    reference = train(_model(), loader, _cfg(), tmp_path / "a" / "last.pt", "fp")
+
+    def stop_after_first_epoch(epoch, _summary):
+        if epoch == 0:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train(_model(), loader, _cfg(), tmp_path / "b" / "last.pt", "fp", on_epoch=stop_after_first_epoch)
+    resumed = train(_model(seed=123), loader, _cfg(), tmp_path / "b" / "last.pt", "fp")
+    for (name, a), (_, b) in zip(reference.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+def test_checkpoint_of_other_params_is_not_resumed(tmp_path):
+    loader = DataLoader(RandomPairs(), batch_size=4)
+    train(_model(), loader, _cfg(epochs=1), tmp_path / "last.pt", "fp-one")
+    first = torch.load(tmp_path / "last.pt", weights_only=False)
+    train(_model(), loader, _cfg(epochs=1), tmp_path / "last.pt", "fp-two")
+    second = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert first["fingerprint"] == "fp-one" and second["fingerprint"] == "fp-two" and second["step"] == 2
+
+
+def test_nan_loss_stops_with_step_ids_and_terms(tmp_path):
+    model = _model()
+    original = model.compute_losses
+
+    def poisoned(batch):
+        losses = original(batch)
+        losses["rot"] = losses["rot"] * float("nan")
+        losses["loss"] = losses["loss"] + losses["rot"]
+        return losses
+
+    model.compute_losses = poisoned
+    with pytest.raises(NonFiniteLoss, match=r"step 0: terms .*'rot': nan.*pair_id \[\d+, \d+, \d+, \d+\]"):
+        train(model, DataLoader(RandomPairs(), batch_size=4), _cfg(), tmp_path / "last.pt", "fp")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, out_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+    model = _model()
+    loader = DataLoader(RandomPairs(rank=rank, world=world), batch_size=2)
+    train(model, loader, _cfg(epochs=1), out_dir / f"rank{rank}" / "last.pt", "fp")
+    torch.save(model.state_dict(), out_dir / f"weights{rank}.pt")
+    dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes_end_with_identical_weights(tmp_path):
+    mp.spawn(_ddp_worker, args=(2, _free_port(), tmp_path), nprocs=2, join=True)
+    a, b = torch.load(tmp_path / "weights0.pt"), torch.load(tmp_path / "weights1.pt")
+    initial = _model().state_dict()
+    assert any(not torch.equal(a[k], initial[k]) for k in a), "training changed nothing"
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
