@@ -104,6 +104,8 @@ train:
   max_steps: 0  # stop after this many steps; 0 = all epochs
 
 evaluate:
+  seed: 0  # RANSAC seed of the SIFT baseline
   thresholds_deg: [15.0, 30.0]
   angle_bin_deg: 15.0
   baselines: [identity, sift]
+  compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs

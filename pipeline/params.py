@@ -10,7 +10,7 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 
@@ -65,11 +65,15 @@ class PackConfig:
 
 @dataclass(frozen=True)
 class EvaluateConfig:
-    """What the evaluate stage measures."""
+    """What the evaluate stage measures, and against what."""
 
-    thresholds_deg: tuple[float, ...] = (15.0, 30.0)
+    seed: int = field(default=0, metadata={"min": 0, "help": "RANSAC seed of the SIFT baseline"})
+    thresholds_deg: tuple[float, ...] = field(default=(15.0, 30.0), metadata={"min": 0.0, "max": 180.0})
     angle_bin_deg: float = field(default=15.0, metadata={"min": 1.0, "max": 180.0})
-    baselines: tuple[str, ...] = ("identity", "sift")
+    baselines: tuple[Literal["identity", "sift"], ...] = ("identity", "sift")
+    # Further trained models scored on the same pairs (e.g. the `global` regression ablation),
+    # each named by its file stem; missing files are skipped with a log line.
+    compare_models: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

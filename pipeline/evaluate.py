@@ -1,0 +1,220 @@
+"""Stage ``evaluate``: the unseen-category scoreboard, model beside baselines on the same pairs.
+
+    python -m pipeline.evaluate [--params params.yaml]
+
+For ``test`` (unseen categories) and ``val`` (seen categories): mAE, median, Acc@15 and
+Acc@30, overall, per category and per ground-truth angle bin, for the model and every
+baseline in ``evaluate.baselines``, in ``metrics/eval.json``; per-pair predictions in
+``metrics/predictions.parquet``; accuracy-vs-threshold and error-vs-angle plots under
+``metrics/plots/`` (JSON for ``dvc plots``, PNG for the README).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from tqdm import tqdm
+
+from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.loader import PairDataset, make_loader
+from pipeline.params import Params
+from pipeline.shards import decode_view
+from render.camera import intrinsics
+from sacpose.baselines import SiftBaseline
+from sacpose.geometry import angular_error_deg
+from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
+from sacpose.model import SACPose
+from sacpose.preprocess import fold_inplane, prepare_view
+from sacpose.training import resolve_device, rotation_errors
+
+log = logging.getLogger("pipeline.evaluate")
+SHARDS = Path("data/shards")
+MODEL_PATH = Path("models/sacpose.pt")
+METRICS = Path("metrics")
+SIFT_SIZE = 224  # SIFT gets the protocol's crop size, not the small model input: its best chance
+MODEL_NAME = "sacpose"
+
+
+@dataclass
+class MethodResult:
+    dR: np.ndarray                      # (P, 3, 3) predicted
+    confidence: np.ndarray | None = None  # (P,) mean keypoint confidence
+    fallbacks: int = 0                  # pairs a baseline could not solve (scored as identity)
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def load_model(path: Path, device: torch.device) -> tuple[SACPose, dict]:
+    """The trained model and its checkpoint metadata, built from the params stored with it."""
+    from pipeline.params import parse_params
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    params = parse_params(checkpoint["params"], f"{path} (stored params)")
+    model = SACPose(params.model, params.loss)
+    model.load_state_dict(checkpoint["model"])
+    return model.to(device).eval(), checkpoint
+
+
+def ground_truth(dataset: PairDataset) -> np.ndarray:
+    """(P, 3, 3) dR of every pair, with the stored perturbations folded in (as the model sees it)."""
+    out = np.empty((len(dataset), 3, 3))
+    for i in range(len(dataset)):
+        p_query, p_ref = dataset.perturbations(i)
+        R_q = fold_inplane(dataset.view_R[dataset.pairs["query"][i]], p_query.theta_deg)
+        R_r = fold_inplane(dataset.view_R[dataset.pairs["ref"][i]], p_ref.theta_deg)
+        out[i] = R_r @ R_q.T
+    return out
+
+
+def sift_view(dataset: PairDataset, view: int, theta_deg: float, hfov_deg: float):
+    """uint8 crop (S, S, 3), mask (S, S) and the intrinsics of the crop for the folded camera.
+
+    The crop transform T maps full-image pixels to crop pixels and includes the in-plane
+    turn; since the turn is folded into R (R' = Rz R), the crop's intrinsics are
+    T @ K @ Rz^T, which is again a pinhole K (scale and shift only).
+    """
+    rgba = decode_view(dataset.view_png(view))
+    size = int(dataset.view_size[view])
+    image, mask, transform = prepare_view(rgba, SIFT_SIZE, size, theta_deg, None,
+                                          (dataset.view_x0[view], dataset.view_y0[view]))
+    K = intrinsics(size, hfov_deg)
+    K_crop = transform @ K @ fold_inplane(np.eye(3), theta_deg).T
+    rgb = (image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    return rgb, mask[0].numpy() > 0.5, K_crop
+
+
+def run_sift(dataset: PairDataset, hfov_deg: float, seed: int) -> MethodResult:
+    sift = SiftBaseline(seed=seed)
+    dR, fallbacks, start = np.empty((len(dataset), 3, 3)), 0, time.perf_counter()
+    for i in tqdm(range(len(dataset)), desc=f"sift {dataset.split}", unit="pair", disable=None):
+        p_query, p_ref = dataset.perturbations(i)
+        q, q_mask, K_q = sift_view(dataset, int(dataset.pairs["query"][i]), p_query.theta_deg, hfov_deg)
+        r, r_mask, K_r = sift_view(dataset, int(dataset.pairs["ref"][i]), p_ref.theta_deg, hfov_deg)
+        result = sift(q, r, K_q, K_r, q_mask, r_mask)
+        dR[i], fallbacks = result.dR, fallbacks + result.fallback
+    return MethodResult(dR, fallbacks=fallbacks, seconds=time.perf_counter() - start)
+
+
+def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device) -> MethodResult:
+    loader = make_loader(split_dir, model.cfg.image_size, params.train.batch_size, workers=0, seed=params.pack.seed,
+                         rank=0, world_size=1)
+    start = time.perf_counter()
+    result = rotation_errors(model, loader, device)
+    order = np.argsort(result["pair_id"], kind="stable")  # the loader does not shuffle eval splits; be sure
+    return MethodResult(result["dR_pred"][order], confidence=result["confidence"][order],
+                        seconds=time.perf_counter() - start)
+
+
+def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
+    return angular_error_deg(torch.from_numpy(dR_gt), torch.from_numpy(np.asarray(dR_pred, dtype=np.float64))).numpy()
+
+
+def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device: torch.device):
+    dataset = PairDataset(SHARDS / name, params.model.image_size, augment=False, seed=params.pack.seed)
+    dR_gt = ground_truth(dataset)
+    gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
+    methods: dict[str, MethodResult] = {}
+    for method, model in models.items():
+        methods[method] = run_model(model, SHARDS / name, params, device)
+    if "identity" in params.evaluate.baselines:
+        methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
+    if "sift" in params.evaluate.baselines:
+        methods["sift"] = run_sift(dataset, params.render.hfov_deg, params.evaluate.seed)
+    thresholds = params.evaluate.thresholds_deg
+    categories = dataset.pairs["category"]
+    report, curves, rows = {}, {}, []
+    for method, result in methods.items():
+        errors = score(dR_gt, result.dR)
+        report[method] = {**summarise_errors(errors, thresholds),
+                          "per_category": per_group(errors, categories, thresholds),
+                          "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
+                          "fallback_pairs": result.fallbacks, "seconds": round(result.seconds, 3)}
+        curves[method] = (accuracy_curve(errors), per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg))
+        for i in range(len(dataset)):
+            rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
+                         "object_id": dataset.pairs["object_id"][i], "category": categories[i],
+                         "dR_gt": dR_gt[i].reshape(-1).tolist(), "dR_pred": np.asarray(result.dR[i]).reshape(-1).tolist(),
+                         "gt_angle_deg": float(gt_angle[i]), "error_deg": float(errors[i]),
+                         "confidence": None if result.confidence is None else float(result.confidence[i])})
+    return report, curves, rows
+
+
+def write_plots(split: str, curves: dict, out_dir: Path) -> None:
+    """JSON tables for ``dvc plots`` (one column per method) and a PNG of both plots."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    methods = list(curves)
+    accuracy = [{"threshold_deg": point["threshold_deg"], **{m: curves[m][0][i]["accuracy"] for m in methods}}
+                for i, point in enumerate(curves[methods[0]][0])]
+    bins = list(curves[methods[0]][1])
+    by_angle = [{"gt_angle_deg": float(b.split("-")[0]) + 7.5 if "-" in b else 0.0,
+                 **{m: curves[m][1][b]["mae_deg"] for m in methods}} for b in bins]
+    (out_dir / f"accuracy_{split}.json").write_text(json.dumps(accuracy, indent=1))
+    (out_dir / f"error_vs_angle_{split}.json").write_text(json.dumps(by_angle, indent=1))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    for m in methods:
+        left.plot([p["threshold_deg"] for p in accuracy], [p[m] for p in accuracy], label=m)
+        right.plot([p["gt_angle_deg"] for p in by_angle], [p[m] for p in by_angle], marker="o", label=m)
+    left.set(xlabel="threshold (deg)", ylabel="accuracy", title=f"{split}: accuracy vs threshold", xlim=(0, 180))
+    right.set(xlabel="ground-truth relative angle (deg)", ylabel="mean error (deg)", title=f"{split}: error vs angle")
+    for axis in (left, right):
+        axis.grid(alpha=0.3)
+        axis.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / f"curves_{split}.png", dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+PREDICTIONS_SCHEMA = pa.schema([
+    ("split", pa.string()), ("method", pa.string()), ("pair_id", pa.int64()), ("object_id", pa.string()),
+    ("category", pa.string()), ("dR_gt", pa.list_(pa.float64(), 9)), ("dR_pred", pa.list_(pa.float64(), 9)),
+    ("gt_angle_deg", pa.float64()), ("error_deg", pa.float64()), ("confidence", pa.float64()),
+])
+
+
+def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
+    device = resolve_device(params.train.device)
+    models = {}
+    named = [(MODEL_NAME, model_path)] + [(Path(p).stem, Path(p)) for p in params.evaluate.compare_models]
+    for name, path in named:
+        if path.is_file():
+            models[name], checkpoint = load_model(path, device)
+            log.info("model %s: %s (code %s)", name, path, checkpoint.get("code_version"))
+        else:
+            log.warning("%s not found: %s is not scored", path, name)
+    report, rows = {}, []
+    for split in ("test", "val"):
+        if not (SHARDS / split / "manifest.json").is_file():
+            log.warning("no %s split packed; skipped", split)
+            continue
+        report[split], curves, split_rows = evaluate_split(split, models, params, device)
+        rows += split_rows
+        write_plots(split, curves, METRICS / "plots")
+        for method, summary in report[split].items():
+            log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
+                     summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
+                     summary["acc15"] or 0.0, summary["acc30"] or 0.0)
+    METRICS.mkdir(parents=True, exist_ok=True)
+    (METRICS / "eval.json").write_text(json.dumps(report, indent=1, sort_keys=False))
+    pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), METRICS / "predictions.parquet")
+    return report
+
+
+def main(argv=None) -> int:
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    with timed(log, "evaluate"):
+        run(params)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

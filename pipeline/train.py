@@ -1,0 +1,102 @@
+"""Stage ``train``: SAC-Pose from the packed shards.
+
+    python -m pipeline.train [--params params.yaml]
+    torchrun --nproc_per_node=N -m pipeline.train     # DistributedDataParallel
+
+Reads ``data/shards/train`` (and ``val`` for per-epoch validation), writes
+``models/sacpose.pt`` (weights, resolved params, split digest, code version) and keeps
+``models/checkpoints/last.pt``: a rerun after an interruption resumes from it. Logs every
+loss term, the learning rate and pairs/s with dvclive under ``dvclive/``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.config import to_mapping
+from pipeline.loader import make_loader
+from pipeline.params import Params, section_digest
+from sacpose.model import SACPose
+from sacpose.training import distributed_context, seed_everything, train
+
+log = logging.getLogger("pipeline.train")
+SHARDS = Path("data/shards")
+MODEL_PATH = Path("models/sacpose.pt")
+CHECKPOINT = Path("models/checkpoints/last.pt")
+LIVE_DIR = Path("dvclive")
+CHECKPOINT_VERSION = 1
+
+
+def code_version() -> str:
+    """The git commit of the code (with '+dirty' for local changes), or 'unknown' outside git."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "sacpose", "pipeline"], capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def data_digest(split_dir: Path) -> str:
+    """The manifest's own digest of a packed split: it changes whenever the shards do."""
+    manifest = json.loads((split_dir / "manifest.json").read_text())
+    return manifest.get("digest") or section_digest(manifest)
+
+
+def fingerprint(params: Params) -> str:
+    """What a checkpoint must match to be resumed: model, loss, train params and the data."""
+    parts = [section_digest(params.model), section_digest(params.loss), section_digest(params.train),
+             data_digest(SHARDS / "train")]
+    return "-".join(p[:12] for p in parts)
+
+
+def build_model(params: Params) -> SACPose:
+    torch.manual_seed(params.train.seed)  # the initial weights come from the train seed
+    return SACPose(params.model, params.loss)
+
+
+def run(params: Params) -> SACPose:
+    cfg = params.train
+    rank, world = distributed_context()
+    seed_everything(cfg.seed, cfg.deterministic)
+    train_loader = make_loader(SHARDS / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
+                               seed=cfg.seed, rank=rank, world_size=world, drop_last=world > 1)
+    val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
+                             rank=0, world_size=1) if (SHARDS / "val" / "manifest.json").is_file() else None
+    model = build_model(params)
+    log.info("model: %.2fM parameters, %d train pairs, %d steps per epoch on %d process(es)",
+             sum(p.numel() for p in model.parameters()) / 1e6, len(train_loader.dataset), len(train_loader), world)
+    live = None
+    if rank == 0:
+        from dvclive import Live
+        live = Live(dir=str(LIVE_DIR), resume=CHECKPOINT.is_file(), save_dvc_exp=False, dvcyaml=None)
+        live.log_params({"train": to_mapping(cfg), "model": to_mapping(params.model)})
+    model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live)
+    if rank == 0:
+        MODEL_PATH.parent.mkdir(parents=True, exist_ok=True)
+        tmp = MODEL_PATH.with_suffix(".tmp")
+        torch.save({"version": CHECKPOINT_VERSION, "model": model.state_dict(), "params": to_mapping(params),
+                    "split_digest": data_digest(SHARDS / "train"), "code_version": code_version()}, tmp)
+        tmp.replace(MODEL_PATH)
+        live.end()
+        log.info("wrote %s", MODEL_PATH)
+    return model
+
+
+def main(argv=None) -> int:
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    with timed(log, "train"):
+        run(params)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
