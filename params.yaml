@@ -21,6 +21,7 @@ render:
   light_intensity_range: [2.0, 4.0]
   light_elevation_range_deg: [10.0, 90.0]
   ambient_range: [0.3, 0.6]
+  antialias: false  # pyrender 4x MSAA / Workbench 8 samples; off is ~2.5x faster on CPU GL and RGB edges match the mask
   save_depth: false  # store 16-bit depth PNGs (millimetres)
   workers: 0  # render processes; 0 = cores
   seed: 0

@@ -16,6 +16,7 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -24,7 +25,9 @@ import trimesh
 from tqdm import tqdm
 
 from pipeline import procedural
-from pipeline.params import MeshesConfig
+
+if TYPE_CHECKING:  # render workers import this module: keep torch (via params) out of them
+    from pipeline.params import MeshesConfig
 
 log = logging.getLogger(__name__)
 

@@ -55,6 +55,10 @@ class RenderConfig:
     light_intensity_range: tuple[float, float] = field(default=(2.0, 4.0), metadata={"min": 0.0, "max": 100.0})
     light_elevation_range_deg: tuple[float, float] = field(default=(10.0, 90.0), metadata={"min": -90.0, "max": 90.0})
     ambient_range: tuple[float, float] = field(default=(0.3, 0.6), metadata={"min": 0.0, "max": 10.0})
+    # Anti-aliased edges: pyrender 4x MSAA, Workbench 8 samples (Cycles always filters).
+    # Off, each pixel is its centre's sample, so RGB edges match the mask exactly, and
+    # software GL (llvmpipe) renders about 2.5x faster (bench/render.py).
+    antialias: bool = field(default=False, metadata={"help": "multisampled edges (slower on CPU GL)"})
     save_depth: bool = field(default=False, metadata={"help": "store 16-bit depth PNGs (millimetres)"})
     workers: int = field(default=0, metadata={"min": 0, "max": 256, "help": "render processes; 0 = cores"})
     seed: int = field(default=0, metadata={"min": 0})

@@ -1,0 +1,59 @@
+"""Stage ``render``: every usable object of the mesh index -> view shards with masks and rotations.
+
+    python -m pipeline.render [--params params.yaml] [--part I/N] [--index data/meshes/index.parquet]
+                              [--out data/views] [--workers W] [--contact-sheet PNG]
+
+Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
+``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). Rerunning renders only
+objects without a valid shard; ``--part I/N`` renders every N-th object from the I-th, and
+folders of different parts merge by copying them together and running the stage once more
+(it renders nothing and rewrites the manifest).
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+from pipeline.cli import stage_parser, start_stage
+from pipeline.meshsets import read_index
+from pipeline.views import RenderError, contact_sheet_from_views, parse_part, render_index, summary_line
+
+log = logging.getLogger("pipeline.render")
+
+
+def main(argv=None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0])
+    parser.add_argument("--part", default="0/1", help="render every N-th object starting at I (default 0/1: all)")
+    parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index")
+    parser.add_argument("--out", type=Path, default=Path("data/views"), help="output folder")
+    parser.add_argument("--workers", type=int, default=None, help="override render.workers (0 = cores)")
+    parser.add_argument("--contact-sheet", type=Path, default=None, help="also write a contact sheet PNG here")
+    args, params = start_stage(parser, argv)
+    try:
+        part = parse_part(args.part)
+    except ValueError as err:
+        parser.error(str(err))
+    if not args.index.is_file():
+        log.error("%s: mesh index not found (run the meshes stage first)", args.index)
+        return 2
+    config = params.render
+    workers = args.workers if args.workers not in (None, 0) else (config.workers or None)
+    try:
+        summary, manifest = render_index(read_index(args.index), config, args.out, part, workers)
+    except RenderError as err:
+        log.error("%s", err)
+        return 3
+    print(summary_line(summary, config.backend), flush=True)
+    for object_id, reason in summary.rejects:
+        log.info("rejected %s: %s", object_id, reason)
+    log.info("manifest: %d of %d objects rendered, %d rejected, %d missing (%d views, %.1f MB)",
+             manifest["rendered"], manifest["objects"], manifest["rejected"], manifest["missing"],
+             manifest["rows"], manifest["bytes"] / 2**20)
+    if args.contact_sheet is not None and manifest["shards"]:
+        log.info("contact sheet: %s", contact_sheet_from_views(args.out, args.contact_sheet))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
