@@ -27,3 +27,93 @@ stages:
       # transform); the stage re-renders or deletes any shard whose key does not match.
       - data/views:
           persist: true
+  split:
+    cmd: python -m pipeline.split
+    deps:
+      - data/meshes/index.parquet
+      - pipeline/split.py
+      - pipeline/splits.py
+    params:
+      - split
+    outs:
+      - data/split.json
+  pack:
+    cmd: python -m pipeline.pack
+    deps:
+      - data/views
+      - data/split.json
+      - pipeline/pack.py
+      - pipeline/pairs.py
+      - pipeline/shards.py
+      - pipeline/augment.py
+      - pipeline/splits.py
+      - sacpose/preprocess.py
+    params:
+      - pack
+    outs:
+      - data/shards
+  train:
+    cmd: python -m pipeline.train
+    deps:
+      - data/shards/train
+      - data/shards/val
+      - pipeline/train.py
+      - pipeline/loader.py
+      - pipeline/augment.py
+      - pipeline/shards.py
+      - sacpose
+    params:
+      - model
+      - loss
+      - train
+    outs:
+      - models/sacpose.pt
+      # persist + no cache: a rerun after an interruption resumes from the last epoch
+      - models/checkpoints:
+          persist: true
+          cache: false
+    metrics:
+      - dvclive/metrics.json:
+          cache: false
+    plots:
+      - dvclive/plots:
+          cache: false
+  evaluate:
+    cmd: python -m pipeline.evaluate
+    deps:
+      - models/sacpose.pt
+      - data/shards/test
+      - data/shards/val
+      - pipeline/evaluate.py
+      - pipeline/loader.py
+      - sacpose
+    params:
+      - evaluate
+      - render.hfov_deg
+      - pack.seed
+      - train.batch_size
+      - train.device
+    outs:
+      - metrics/predictions.parquet
+      - metrics/plots:
+          cache: false
+    metrics:
+      - metrics/eval.json:
+          cache: false
+
+plots:
+  - "Unseen categories: accuracy vs threshold":
+      template: linear
+      x: threshold_deg
+      y:
+        metrics/plots/accuracy_test.json: [sacpose, identity, sift]
+  - "Unseen categories: mean error vs ground-truth angle":
+      template: linear
+      x: gt_angle_deg
+      y:
+        metrics/plots/error_vs_angle_test.json: [sacpose, identity, sift]
+  - "Seen categories (val): accuracy vs threshold":
+      template: linear
+      x: threshold_deg
+      y:
+        metrics/plots/accuracy_val.json: [sacpose, identity, sift]

@@ -97,7 +97,9 @@ train:
   step_epochs: 200
   step_gamma: 0.1
   grad_clip: 1.0  # max gradient norm; 0 = off
-  workers: 2  # DataLoader workers
+  workers: 0  # DataLoader workers; on 2 CPU cores the model, not decoding, is the cost
+  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR
+  augment_background_p: 0.5  # per image: random background behind the mask
   device: auto
   amp: false  # bfloat16 autocast on CUDA
   deterministic: true  # deterministic torch algorithms

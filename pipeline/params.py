@@ -58,8 +58,10 @@ class PackConfig:
     min_mask_px: int = field(default=25, metadata={"min": 0})
     train_pairs_per_object: int = field(default=24, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
-    shard_mb: float = field(default=64.0, metadata={"min": 0.01})
-    # Optional folder of background images for the fixed test-time perturbation.
+    # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
+    shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})
+    # Optional folder of background images for the fixed test/val perturbation (replaces the synthetic
+    # colour/gradient/noise there); training always draws synthetic backgrounds, so test images stay unseen.
     background_dir: str | None = None
 
 

@@ -68,7 +68,8 @@ def run(params: Params) -> SACPose:
     rank, world = distributed_context()
     seed_everything(cfg.seed, cfg.deterministic)
     train_loader = make_loader(SHARDS / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
-                               seed=cfg.seed, rank=rank, world_size=world, drop_last=world > 1)
+                               seed=cfg.seed, rank=rank, world_size=world, inplane_p=cfg.augment_inplane_p,
+                               background_p=cfg.augment_background_p)
     val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
                              rank=0, world_size=1) if (SHARDS / "val" / "manifest.json").is_file() else None
     model = build_model(params)

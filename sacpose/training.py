@@ -43,7 +43,12 @@ class TrainConfig:
     step_epochs: int = field(default=200, metadata={"min": 1})
     step_gamma: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
     grad_clip: float = field(default=1.0, metadata={"min": 0.0, "help": "max gradient norm; 0 = off"})
-    workers: int = field(default=2, metadata={"min": 0, "max": 64, "help": "DataLoader workers"})
+    workers: int = field(default=0, metadata={"min": 0, "max": 64,
+                                              "help": "DataLoader workers; on 2 CPU cores the model, not decoding, is the cost"})
+    augment_inplane_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
+                                                            "help": "per image: in-plane turn U[-180, 180], folded into dR"})
+    augment_background_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
+                                                               "help": "per image: random background behind the mask"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
@@ -132,6 +137,16 @@ def load_checkpoint(path: Path, fingerprint: str) -> dict | None:
 
 # --- the loop ------------------------------------------------------------------------------
 
+def equal_steps(local_steps: int, world: int, device: torch.device) -> int:
+    """Steps per epoch every rank can take: ranks' shares may differ by a sample, and a rank
+    that steps alone would wait forever in DDP's all-reduce."""
+    if world == 1:
+        return local_steps
+    steps = torch.tensor([local_steps], device=device)
+    dist.all_reduce(steps, op=dist.ReduceOp.MIN)
+    return int(steps.item())
+
+
 class LossModule(torch.nn.Module):
     """``forward(batch) -> losses``: the unit DistributedDataParallel wraps."""
 
@@ -193,7 +208,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     if world > 1:  # DDP hooks forward(): route the whole loss through it so gradients all-reduce
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = make_optimizer(model, cfg)
-    steps_per_epoch = len(train_loader)
+    steps_per_epoch = equal_steps(len(train_loader), world, device)
     schedule = make_schedule(optimizer, cfg, steps_per_epoch)
     start_epoch, step = 0, 0
     state = load_checkpoint(checkpoint, fingerprint)
@@ -214,7 +229,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
                 owner.set_epoch(epoch)
         net.train()
         seen, tick = 0, time.perf_counter()
-        for batch in train_loader:
+        for batch, _ in zip(train_loader, range(steps_per_epoch)):
             batch = to_device(batch, device)
             with autocast:
                 losses = net(batch)

@@ -1,0 +1,245 @@
+"""Packed shards: the on-disk layout of ``data/shards/{train,val,test}/``, and its checks.
+
+Layout of one split directory::
+
+    manifest.json                 schema version, counts, and per file: rows, bytes, sha256
+    shard-00000.views.arrow       one row per view (image bytes), Arrow IPC, uncompressed
+    shard-00000.pairs.arrow       one row per pair: indices into that shard's views file
+    ...
+    backgrounds.arrow             only with pack.background_dir: the user's background images
+
+Why views and pairs are separate tables: a view appears in several pairs (train: 24
+pairs over 12 views, each view in about 4 of them), so storing an image per pair would
+copy every image several times. Each view's image is stored once per shard and a pair is
+two row numbers plus its ground truth and fixed perturbation (about 100 bytes). All pairs
+of an object live in the shard that holds its views, so a shard is self-contained and a
+reader needs exactly one mapping per shard. Arrow IPC without compression is memory-mapped
+and sliced without copying: reading an image is an offset lookup in the mapped file.
+
+Why the stored image is not the render's PNG as is: pack re-encodes each view once as an
+RGBA PNG of the object's bounding box (render over black, mask as alpha), with the box
+offset (x0, y0). Outside that box the render is black and the mask empty, which is what
+the loader's warp fills in, so the loader's output is identical to working on the full
+render, with one PNG decode per view instead of two and only the object's pixels to
+inflate; the mask's outline (convex hull of its pixel corners, a few dozen integers) is
+stored too, so the crop box needs no pass over the mask (``bench/loader.py`` measures the
+effect against a folder of the render's PNG files).
+
+A file whose size, sha256, row count or schema does not match the manifest raises
+:class:`ShardError` naming the file; readers check size, schema and rows on every open
+(cheap) and the sha256 when asked (``verify_split``), so nothing reads silently from a
+truncated or foreign file.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from sacpose.preprocess import mask_outline
+
+SHARD_SCHEMA_VERSION = 1
+PNG_COMPRESSION = 3  # zlib level: decode speed is the same for 1..9, level 3 is ~3% smaller than 1
+
+VIEWS_SCHEMA = pa.schema([
+    ("object_id", pa.string()),
+    ("category", pa.string()),
+    ("view", pa.int16()),
+    ("image_size", pa.int32()),          # side of the full square render
+    ("x0", pa.int32()),                  # where the stored crop's pixel (0, 0) lies in the render
+    ("y0", pa.int32()),
+    ("rgba_png", pa.binary()),           # RGBA PNG of the object's box: render over black, alpha = mask
+    ("R", pa.list_(pa.float64(), 9)),    # row-major world-to-camera (OpenCV)
+    ("K", pa.list_(pa.float64(), 9)),
+    ("cam_pos", pa.list_(pa.float64(), 3)),
+    ("mask_area", pa.int32()),
+    ("outline", pa.list_(pa.int32())),   # convex hull of the mask's pixel corners, u0 v0 u1 v1 ... (render px)
+], metadata={"sacpose.table": "views", "sacpose.schema_version": str(SHARD_SCHEMA_VERSION)})
+
+PAIRS_SCHEMA = pa.schema([
+    ("pair_id", pa.int64()),             # unique within the split
+    ("object_id", pa.string()),
+    ("category", pa.string()),
+    ("query", pa.int32()),               # row of the query view in this shard's views file
+    ("ref", pa.int32()),
+    ("query_view", pa.int16()),
+    ("ref_view", pa.int16()),
+    ("dR", pa.list_(pa.float64(), 9)),   # R_ref @ R_query^T of the cameras, before perturbations
+    ("angle_deg", pa.float64()),         # geodesic angle of dR
+    ("query_theta_deg", pa.float64()),   # fixed in-plane turn (test/val); 0 in train
+    ("ref_theta_deg", pa.float64()),
+    ("query_bg", pa.int8()),             # fixed background kind (pipeline.augment); 0 = none
+    ("ref_bg", pa.int8()),
+    ("query_bg_seed", pa.int64()),
+    ("ref_bg_seed", pa.int64()),
+], metadata={"sacpose.table": "pairs", "sacpose.schema_version": str(SHARD_SCHEMA_VERSION)})
+
+BACKGROUNDS_SCHEMA = pa.schema([
+    ("name", pa.string()),
+    ("png", pa.binary()),                # RGB PNG, short side at most BACKGROUND_PX
+], metadata={"sacpose.table": "backgrounds", "sacpose.schema_version": str(SHARD_SCHEMA_VERSION)})
+
+SCHEMAS = {"views": VIEWS_SCHEMA, "pairs": PAIRS_SCHEMA, "backgrounds": BACKGROUNDS_SCHEMA}
+
+
+class ShardError(ValueError):
+    """A shard file that does not match its manifest (missing, truncated, altered, wrong schema)."""
+
+
+def schema_fingerprint(schema: pa.Schema) -> str:
+    """sha256 of the serialised schema (fields, types and metadata)."""
+    return hashlib.sha256(schema.serialize().to_pybytes()).hexdigest()
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# --- encoding one view ------------------------------------------------------------------------
+
+def decode_png(data, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if array is None:
+        raise ValueError("not a decodable PNG")
+    return array
+
+
+def encode_view(rgb_png: bytes, mask_png: bytes) -> tuple[bytes, int, int, int, list[int]]:
+    """A render's RGB and mask PNGs as (RGBA PNG of the object's box, x0, y0, mask pixels, outline).
+
+    The box covers every non-black pixel and every mask pixel, so nothing outside it
+    differs from "black, no object". An empty view is a 1x1 transparent pixel at (0, 0).
+    ``outline`` is :func:`sacpose.preprocess.mask_outline` of the mask, flattened: the
+    loader's crop box comes from it without another pass over the mask.
+    """
+    bgr = decode_png(rgb_png, cv2.IMREAD_COLOR)  # (H, W, 3) BGR
+    mask = decode_png(mask_png, cv2.IMREAD_GRAYSCALE) > 0  # 1-bit or 8-bit, 255 = object
+    if mask.shape != bgr.shape[:2]:
+        raise ValueError(f"mask {mask.shape} and image {bgr.shape[:2]} differ in size")
+    alpha = mask.astype(np.uint8) * 255
+    x, y, w, h = cv2.boundingRect(((bgr.max(axis=2) > 0) | mask).astype(np.uint8))
+    if w == 0 or h == 0:
+        x, y, w, h = 0, 0, 1, 1
+    bgra = np.dstack([bgr[y:y + h, x:x + w], alpha[y:y + h, x:x + w]])
+    ok, png = cv2.imencode(".png", bgra, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    outline = mask_outline(alpha[y:y + h, x:x + w], (x, y))  # integer pixel corners
+    return png.tobytes(), x, y, int(mask.sum()), outline.round().astype(np.int64).reshape(-1).tolist()
+
+
+def decode_view(data) -> np.ndarray:
+    """(h, w, 4) uint8 RGBA of a stored view crop (alpha = mask)."""
+    bgra = decode_png(data, cv2.IMREAD_UNCHANGED)
+    if bgra.ndim != 3 or bgra.shape[2] != 4:
+        raise ValueError(f"stored view is not RGBA: shape {bgra.shape}")
+    return cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGBA)
+
+
+# --- writing -------------------------------------------------------------------------------
+
+def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> dict[str, Any]:
+    """Write ``table`` as one uncompressed Arrow IPC record batch; returns its manifest entry.
+
+    One batch, no compression, no timestamps: the bytes depend only on the rows.
+    """
+    table = table.cast(schema).combine_chunks()
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with pa.OSFile(str(tmp), "wb") as sink:
+        with pa.ipc.new_file(sink, schema, options=pa.ipc.IpcWriteOptions(compression=None)) as writer:
+            for batch in table.to_batches(max_chunksize=max(table.num_rows, 1)):
+                writer.write_batch(batch)
+    os.replace(tmp, path)
+    return {"file": path.name, "rows": table.num_rows, "bytes": path.stat().st_size, "sha256": sha256_file(path)}
+
+
+def write_manifest(path: Path, manifest: Mapping[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+# --- reading and checking ------------------------------------------------------------------
+
+def read_manifest(split_dir: Path) -> dict[str, Any]:
+    path = Path(split_dir) / "manifest.json"
+    if not path.is_file():
+        raise ShardError(f"{path}: manifest not found (run `python -m pipeline.pack`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ShardError(f"{path}: not valid JSON: {err}") from None
+    if manifest.get("schema_version") != SHARD_SCHEMA_VERSION:
+        raise ShardError(f"{path}: schema_version {manifest.get('schema_version')!r}, this code reads "
+                         f"{SHARD_SCHEMA_VERSION} (repack with `dvc repro pack`)")
+    for kind, schema in SCHEMAS.items():
+        if manifest.get("schemas", {}).get(kind) != schema_fingerprint(schema):
+            raise ShardError(f"{path}: the {kind} schema of the manifest differs from this code's (repack)")
+    return manifest
+
+
+def manifest_files(manifest: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """(kind, entry) of every file a manifest lists."""
+    files = [(kind, shard[kind]) for shard in manifest["shards"] for kind in ("views", "pairs")]
+    if manifest.get("backgrounds"):
+        files.append(("backgrounds", manifest["backgrounds"]))
+    return files
+
+
+def open_table(split_dir: Path, entry: Mapping[str, Any], kind: str, check_sha256: bool = False) -> pa.Table:
+    """Memory-map one listed file and check it against its manifest entry; zero-copy table.
+
+    Size, schema and row count are checked on every open; ``check_sha256`` also hashes it.
+    """
+    path = Path(split_dir) / entry["file"]
+    if not path.is_file():
+        raise ShardError(f"{path}: shard listed in the manifest is missing")
+    size = path.stat().st_size
+    if size != entry["bytes"]:
+        raise ShardError(f"{path}: shard is {size} bytes, the manifest says {entry['bytes']} (truncated or rewritten)")
+    if check_sha256 and sha256_file(path) != entry["sha256"]:
+        raise ShardError(f"{path}: shard sha256 does not match the manifest (corrupted or altered)")
+    try:
+        reader = pa.ipc.open_file(pa.memory_map(str(path), "r"))
+        table = reader.read_all()
+    except (pa.ArrowInvalid, OSError) as err:
+        raise ShardError(f"{path}: not a readable Arrow IPC shard: {err}") from None
+    if not table.schema.equals(SCHEMAS[kind], check_metadata=True):
+        raise ShardError(f"{path}: schema does not match the {kind} schema of manifest version "
+                         f"{SHARD_SCHEMA_VERSION}: {table.schema}")
+    if table.num_rows != entry["rows"]:
+        raise ShardError(f"{path}: shard has {table.num_rows} rows, the manifest says {entry['rows']}")
+    return table
+
+
+def verify_split(split_dir: Path) -> dict[str, Any]:
+    """Check every file of a split directory against its manifest (sha256 included); the manifest."""
+    manifest = read_manifest(split_dir)
+    for kind, entry in manifest_files(manifest):
+        open_table(split_dir, entry, kind, check_sha256=True)
+    return manifest
+
+
+def binary_column(table: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (n+1,) int64, data uint8) views of a one-chunk binary column, without copying.
+
+    Row i's bytes are ``data[offsets[i]:offsets[i + 1]]`` (a numpy view into the mapping).
+    """
+    column = table.column(name)
+    if column.num_chunks != 1:
+        column = pa.chunked_array([pa.concat_arrays(column.chunks)])
+    array = column.chunk(0)
+    _, offsets_buf, data_buf = array.buffers()
+    offsets = np.frombuffer(offsets_buf, dtype=np.int32)[array.offset:array.offset + len(array) + 1]
+    data = np.frombuffer(data_buf, dtype=np.uint8) if data_buf is not None else np.zeros(0, np.uint8)
+    return offsets.astype(np.int64), data

@@ -1,0 +1,43 @@
+"""Stage ``split``: hold out unseen test categories and seen-category validation objects.
+
+    python -m pipeline.split [--params params.yaml] [--index data/meshes/index.parquet] [--out data/split.json]
+
+Reads the mesh index (``ok`` rows only), writes ``data/split.json`` (see ``pipeline.splits``).
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.meshsets import read_index
+from pipeline.splits import SplitError, make_split, write_split
+
+log = logging.getLogger("pipeline.split")
+
+
+def main(argv=None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0])
+    parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index to split")
+    parser.add_argument("--out", type=Path, default=Path("data/split.json"), help="split document to write")
+    args, params = start_stage(parser, argv)
+    if not args.index.is_file():
+        log.error("%s: mesh index not found (run `python -m pipeline.meshes` first)", args.index)
+        return 2
+    try:
+        with timed(log, "split"):
+            document = make_split(read_index(args.index), params.split)
+    except SplitError as err:
+        log.error("%s", err)
+        return 2
+    write_split(document, args.out)
+    for name, counts in document["counts"].items():
+        log.info("%s: %d objects in %d categories (%s)", name, counts["objects"], counts["categories"],
+                 ", ".join(document["splits"][name]["categories"]))
+    log.info("wrote %s (digest %s)", args.out, document["digest"][:12])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""What an image goes through before the model sees it: pure functions on arrays.
+
+Shared by the training loader and a future ``predict``: crop the square box around the
+object mask, aspect-preserving resize and pad to ``image_size``, optionally turn the image
+in-plane (folding the turn into R) and paste a background behind the mask, then convert
+to float tensors in [0, 1].
+
+Pixel convention (protocol.md): continuous image coordinates ``(u, v)`` with pixel
+``(row i, column j)`` covering ``[j, j+1) x [i, i+1)``; its centre is ``(j+0.5, i+0.5)`` and
+the principal point of a square image of side W is ``(W/2, W/2)``. All affines here are
+3x3 homogeneous maps between such coordinates; :func:`warp` converts them to OpenCV's
+integer-centred convention.
+
+In-plane rotation: turning an image counter-clockwise on screen by ``theta`` about the
+principal point gives exactly the image of the camera ``R' = Rz(-theta) @ R`` (the image
+y axis points down, so counter-clockwise on screen is the negative turn about the optical
+axis z). :func:`fold_inplane` applies it; ``tests/test_preprocess.py`` checks it by
+projecting a marker. The crop is computed *after* the turn, around the turned mask, so
+the object is never cut by the turn.
+
+Nothing here imports ``pipeline`` or ``render``.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = [
+    "rot_z", "fold_inplane", "rotation_about", "mask_outline", "square_box", "box_to_output",
+    "crop_transform", "warp", "composite", "to_tensor", "prepare_view",
+]
+
+
+# --- rotations --------------------------------------------------------------------------------
+
+def rot_z(theta_deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``theta_deg`` about +z: [[c, -s, 0], [s, c, 0], [0, 0, 1]]."""
+    t = np.deg2rad(theta_deg)
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:
+    """World-to-camera R (3, 3) of the image turned counter-clockwise on screen by theta.
+
+    ``R' = Rz(-theta) @ R``: a camera point (x, y, z) of the turned image is
+    (c x + s y, -s x + c y, z), the same map :func:`rotation_about` applies to pixels.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"fold_inplane: R must have shape (3, 3), got {R.shape}")
+    return rot_z(-theta_deg) @ R
+
+
+def rotation_about(theta_deg: float, center: tuple[float, float]) -> np.ndarray:
+    """(3, 3) affine turning image points counter-clockwise on screen by theta about ``center``.
+
+    Same as ``cv2.getRotationMatrix2D(center, theta, 1)`` (in continuous coordinates):
+    ``[du', dv'] = [[c, s], [-s, c]] @ [du, dv]``; (1, 0) goes to (0, -1), i.e. up, at 90 deg.
+    """
+    t = np.deg2rad(theta_deg)
+    c, s = np.cos(t), np.sin(t)
+    cx, cy = center
+    return np.array([[c, s, (1 - c) * cx - s * cy],
+                     [-s, c, s * cx + (1 - c) * cy],
+                     [0.0, 0.0, 1.0]])
+
+
+# --- the square box around the mask -------------------------------------------------------------
+
+_CORNERS = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], dtype=np.float32)
+
+
+def mask_outline(mask: np.ndarray, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Convex hull (N, 2) float64 of the mask's pixels, as pixel *corners*, in image coordinates.
+
+    ``mask`` (H, W) is bool or uint8 (non-zero = object). The hull of the pixel squares
+    (not of their centres) makes the box of an unturned mask exactly its pixel bounding box,
+    and the box of any turned mask the bounding box of the turned hull. Empty mask: (0, 2).
+    ``offset`` (u, v) is added: where pixel (0, 0) of ``mask`` sits in the full image.
+    """
+    mask = np.ascontiguousarray(mask, dtype=np.uint8) if mask.dtype != np.uint8 else mask
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2))
+    centres = cv2.convexHull(np.concatenate(contours)).reshape(-1, 1, 2).astype(np.float32)  # (N, 1, 2)
+    corners = (centres + _CORNERS[None]).reshape(-1, 1, 2)  # (4N, 1, 2): each pixel's square
+    hull = cv2.convexHull(corners).reshape(-1, 2).astype(np.float64)
+    return hull + np.asarray(offset, dtype=np.float64)
+
+
+def square_box(points: np.ndarray) -> tuple[float, float, float]:
+    """(centre u, centre v, side) of the square box centred on the bounding box of ``points`` (N, 2)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = (lo + hi) / 2
+    return float(centre[0]), float(centre[1]), float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0))
+
+
+def box_to_output(box: tuple[float, float, float], out_size: int) -> np.ndarray:
+    """(3, 3) affine from image coordinates to the ``out_size`` square: box centre to the middle,
+    box side to ``out_size`` (one scale for both axes: aspect preserved, the short side padded)."""
+    cu, cv, side = box
+    s = out_size / side
+    return np.array([[s, 0.0, out_size / 2 - s * cu], [0.0, s, out_size / 2 - s * cv], [0.0, 0.0, 1.0]])
+
+
+def crop_transform(outline: np.ndarray, out_size: int, image_size: int, theta_deg: float = 0.0,
+                   principal_point: tuple[float, float] | None = None) -> np.ndarray:
+    """(3, 3) affine from full-image coordinates to the model input of one view.
+
+    First the in-plane turn by ``theta_deg`` about the principal point (default the image
+    centre (image_size/2, image_size/2), the protocol's K), then the square box around the
+    *turned* mask outline (N, 2) scaled to ``out_size``. An empty outline boxes the whole
+    (turned) image.
+    """
+    centre = (image_size / 2.0, image_size / 2.0) if principal_point is None else principal_point
+    turn = rotation_about(theta_deg, centre)
+    if len(outline) == 0:
+        corners = np.array([[0.0, 0.0], [image_size, 0.0], [0.0, image_size], [image_size, image_size]])
+        box = square_box(corners @ turn[:2, :2].T + turn[:2, 2])
+    else:
+        turned = outline @ turn[:2, :2].T + turn[:2, 2]  # (N, 2)
+        box = square_box(turned)
+    return box_to_output(box, out_size) @ turn
+
+
+# --- pixels ---------------------------------------------------------------------------------
+
+def warp(image: np.ndarray, transform: np.ndarray, out_size: int,
+         offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Resample ``image`` (H, W[, C]) uint8 through ``transform`` (3, 3) to (out_size, out_size[, C]).
+
+    ``offset`` (u, v) is where the array's pixel (0, 0) lies in the coordinates ``transform``
+    expects: a view stored as its object's bounding-box crop is warped as if it were the full
+    image. Outside the array everything is 0 (black, no object), which is what the full
+    render holds there. Bilinear; the mask channel comes out soft at the edges.
+    """
+    shift = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+    # OpenCV puts pixel centres on integers: move from/to our +0.5 convention.
+    to_cv = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+    from_cv = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    matrix = (to_cv @ transform @ shift @ from_cv)[:2]
+    return cv2.warpAffine(image, matrix, (out_size, out_size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def composite(rgba: np.ndarray, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(image (3, S, S) float32 in [0, 1], alpha (S, S) uint8) of ``rgba`` (S, S, 4) uint8 over ``background``.
+
+    The RGB is the render over black, so at the soft mask edge it is already colour times
+    coverage (premultiplied): out = rgb + (1 - alpha) * background (S, S, 3) uint8, rounded
+    to uint8 steps and saturated. No background: rgb. Works plane by plane on contiguous
+    uint8 arrays (OpenCV and numpy are several times slower on strided channel views).
+    """
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise ValueError(f"composite: rgba must be (S, S, 4), got {rgba.shape}")
+    *planes, alpha = cv2.split(rgba)
+    if background is not None:
+        inverse = 255 - alpha  # (S, S)
+        planes = [cv2.add(p, cv2.multiply(b, inverse, scale=1 / 255)) for p, b in zip(planes, cv2.split(background))]
+    out = np.empty((3,) + rgba.shape[:2], dtype=np.float32)  # (3, S, S)
+    for channel, plane in enumerate(planes):
+        np.multiply(plane, np.float32(1 / 255), out=out[channel])
+    return out, alpha
+
+
+def to_tensor(array: np.ndarray) -> torch.Tensor:
+    """A float32 (C, H, W) array as a torch tensor (no copy); (H, W) uint8 masks become {0, 1} (1, H, W)."""
+    if array.dtype == np.uint8:  # a mask
+        if array.ndim != 2:
+            raise ValueError(f"to_tensor: a uint8 mask must have shape (H, W), got {array.shape}")
+        return torch.from_numpy((array >= 128).astype(np.float32)[None])
+    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+
+
+def prepare_view(rgba: np.ndarray, out_size: int, image_size: int | None = None, theta_deg: float = 0.0,
+                 background: np.ndarray | None = None, offset: tuple[float, float] = (0.0, 0.0),
+                 principal_point: tuple[float, float] | None = None, outline: np.ndarray | None = None,
+                 ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """One view as the model sees it: (image (3, S, S) float32 [0, 1], mask (1, S, S) {0, 1}, transform).
+
+    ``rgba`` (H, W, 4) uint8: the render over black with the mask (255 = object) as alpha,
+    either the full image or its crop whose pixel (0, 0) is at ``offset`` in an image of
+    side ``image_size`` (default: ``rgba`` is the full square image). ``theta_deg`` turns
+    the view counter-clockwise on screen about ``principal_point`` (default the image
+    centre; use :func:`fold_inplane` for its R);
+    ``background`` (S, S, 3) uint8 is pasted behind the mask. ``outline`` (N, 2), in
+    full-image coordinates, is the alpha's :func:`mask_outline` when the caller has it
+    precomputed. ``transform`` (3, 3) maps full-image coordinates to output coordinates.
+    """
+    if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
+        raise ValueError(f"prepare_view: rgba must be (H, W, 4) uint8, got {rgba.shape} {rgba.dtype}")
+    if image_size is None:
+        if rgba.shape[0] != rgba.shape[1]:
+            raise ValueError(f"prepare_view: a full image must be square, got {rgba.shape[:2]}")
+        image_size = rgba.shape[0]
+    if outline is None:
+        outline = mask_outline(rgba[..., 3], offset)
+    transform = crop_transform(outline, out_size, image_size, theta_deg, principal_point)
+    if background is not None and background.shape != (out_size, out_size, 3):
+        raise ValueError(f"prepare_view: background must be ({out_size}, {out_size}, 3), got {background.shape}")
+    image, alpha = composite(warp(rgba, transform, out_size, offset), background)
+    return torch.from_numpy(image), to_tensor(alpha), transform

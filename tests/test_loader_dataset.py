@@ -1,0 +1,166 @@
+"""The loader: batch contract, dR after folding, per-epoch augmentation, workers, DDP partitioning."""
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from pipeline.loader import PairDataset, PairSampler, make_loader
+from pipeline.pairs import rotation_angle_deg
+from sacpose.preprocess import rot_z
+from tests.synthetic_views import build_packed, input_views
+
+S = 32
+
+
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory):
+    return build_packed(tmp_path_factory.mktemp("packed"))
+
+
+def view_R(dataset, source, index, side):
+    """The render's stored R of one side of pair ``index``."""
+    return np.reshape(source[(dataset.pairs["object_id"][index], int(dataset.pairs[f"{side}_view"][index]))]["R"],
+                      (3, 3))
+
+
+def test_sample_is_the_model_batch_contract(packed):
+    dataset = PairDataset(packed["shards"] / "test", S)
+    sample = dataset[3]
+    assert set(sample) == {"query", "ref", "query_mask", "ref_mask", "dR", "pair_id", "object_id", "category"}
+    for key, shape in (("query", (3, S, S)), ("ref", (3, S, S)), ("query_mask", (1, S, S)),
+                       ("ref_mask", (1, S, S)), ("dR", (3, 3))):
+        assert sample[key].dtype == torch.float32 and tuple(sample[key].shape) == shape, key
+    assert 0 <= sample["query"].min() and sample["query"].max() <= 1 and sample["ref"].max() <= 1
+    assert set(torch.unique(sample["query_mask"]).tolist()) == {0.0, 1.0}
+    dR = sample["dR"].double()
+    assert torch.allclose(dR @ dR.T, torch.eye(3, dtype=torch.float64), atol=1e-6)
+    assert isinstance(sample["pair_id"], int) and sample["category"] == "gamma"
+    assert sample["object_id"].startswith("gamma_")
+
+
+def test_eval_dR_folds_the_stored_reference_turn_into_the_view_rotations(packed):
+    source = input_views(packed["views"])
+    dataset = PairDataset(packed["shards"] / "test", S)
+    turned = 0
+    for index in range(len(dataset)):
+        theta = float(dataset.pairs["ref_theta_deg"][index])
+        R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
+        expected = rot_z(-theta) @ R_r @ R_q.T  # reference image turned counter-clockwise by theta
+        assert np.allclose(dataset[index]["dR"].numpy(), expected, atol=1e-6)
+        turned += abs(theta) > 1
+    assert turned > len(dataset) // 2
+
+
+def test_training_augmentation_is_fresh_per_epoch_and_reproducible(packed):
+    dataset = PairDataset(packed["shards"] / "train", S, seed=11)
+    assert dataset.augment
+    a, b = dataset[(0, 4)], dataset[(0, 4)]
+    assert all(torch.equal(a[k], b[k]) for k in ("query", "ref", "dR"))
+    draws = [dataset.perturbations(i, epoch) for epoch in range(6) for i in range(len(dataset))]
+    turned = np.mean([q.theta_deg != 0 for q, _ in draws] + [r.theta_deg != 0 for _, r in draws])
+    pasted = np.mean([q.bg_kind != 0 for q, _ in draws] + [r.bg_kind != 0 for _, r in draws])
+    assert 0.4 < turned < 0.6 and 0.4 < pasted < 0.6
+    per_epoch = [dataset.perturbations(4, epoch) for epoch in range(4)]
+    assert len({p for p in per_epoch}) == 4
+    dataset.set_epoch(3)
+    assert torch.equal(dataset[4]["query"], dataset[(3, 4)]["query"])
+    other_seed = PairDataset(packed["shards"] / "train", S, seed=12)
+    assert other_seed.perturbations(4, 0) != dataset.perturbations(4, 0)
+    # the label follows the augmentation: angle of dR vs the cameras' angle changes only by the turns
+    source = input_views(packed["views"])
+    for index in range(8):
+        q, r = dataset.perturbations(index, 0)
+        R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
+        expected = rot_z(-r.theta_deg) @ R_r @ (rot_z(-q.theta_deg) @ R_q).T
+        assert np.allclose(dataset[(0, index)]["dR"].numpy(), expected, atol=1e-6)
+
+
+def test_eval_samples_do_not_change_between_epochs(packed):
+    dataset = PairDataset(packed["shards"] / "val", S)
+    first = dataset[(0, 2)]
+    later = dataset[(5, 2)]
+    assert not dataset.augment and torch.equal(first["ref"], later["ref"]) and torch.equal(first["dR"], later["dR"])
+
+
+@pytest.mark.parametrize("n, world", [(10, 2), (11, 2), (7, 3)])
+def test_ddp_ranks_are_disjoint_and_complete_every_epoch(n, world):
+    for epoch in range(3):
+        parts = []
+        for rank in range(world):
+            sampler = PairSampler(n, shuffle=True, seed=4, rank=rank, world_size=world)
+            sampler.set_epoch(epoch)
+            keys = list(sampler)
+            assert len(keys) == len(sampler) and all(e == epoch for e, _ in keys)
+            parts.append([i for _, i in keys])
+        flat = sum(parts, [])
+        assert sorted(flat) == list(range(n))  # complete, each exactly once
+        assert max(map(len, parts)) - min(map(len, parts)) <= 1
+    orders = []
+    for epoch in range(2):
+        sampler = PairSampler(n, seed=4, rank=0, world_size=1)
+        sampler.set_epoch(epoch)
+        orders.append([i for _, i in sampler])
+    assert orders[0] != orders[1]
+    with pytest.raises(ValueError, match="rank 2 is not in 0..1"):
+        PairSampler(n, rank=2, world_size=2)
+
+
+def test_two_rank_loaders_cover_the_split_once(packed):
+    seen = []
+    for rank in range(2):
+        loader = make_loader(packed["shards"] / "train", S, batch_size=4, rank=rank, world_size=2)
+        loader.sampler.set_epoch(1)
+        seen.append([int(i) for batch in loader for i in batch["pair_id"]])
+    assert not set(seen[0]) & set(seen[1])
+    assert sorted(seen[0] + seen[1]) == list(range(len(PairDataset(packed["shards"] / "train", S))))
+
+
+class _Probe(PairDataset):
+    """Reports which process served a sample and which process's mapping it read from."""
+
+    def __getitem__(self, key):
+        sample = super().__getitem__(key)
+        sample["pid"], sample["mapped_pid"] = os.getpid(), self._pid
+        return sample
+
+
+def test_dataloader_with_two_workers_matches_single_process(packed):
+    dataset = _Probe(packed["shards"] / "train", S, seed=2)
+    dataset[0]  # the parent maps the shards first: children must not reuse that mapping
+    parent_pid = os.getpid()
+    single = make_loader(packed["shards"] / "train", S, batch_size=5, workers=0, seed=2)
+    sampler = PairSampler(len(dataset), seed=2)
+    multi = DataLoader(dataset, batch_size=5, sampler=sampler, num_workers=2, persistent_workers=True)
+    for epoch in (0, 1):
+        single.sampler.set_epoch(epoch)
+        sampler.set_epoch(epoch)
+        a, b = list(single), list(multi)
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert torch.equal(x["query"], y["query"]) and torch.equal(x["dR"], y["dR"])
+            assert x["object_id"] == y["object_id"]
+        pids = {int(p) for batch in b for p in batch["pid"]}
+        assert len(pids) == 2 and parent_pid not in pids
+        assert all(torch.equal(batch["pid"], batch["mapped_pid"]) for batch in b)  # each worker its own map
+    ids = sorted(int(i) for batch in b for i in batch["pair_id"])
+    assert ids == list(range(len(dataset)))
+
+
+def test_dataset_pickles_without_its_mappings(packed):
+    dataset = PairDataset(packed["shards"] / "test", S)
+    sample = dataset[1]
+    clone = pickle.loads(pickle.dumps(dataset))
+    assert clone._mapped is None and torch.equal(clone[1]["ref"], sample["ref"])
+
+
+def test_unperturbed_sample_dR_is_the_stored_camera_dR(packed):
+    source = input_views(packed["views"])
+    dataset = PairDataset(packed["shards"] / "train", S, augment=False)
+    for index in range(5):
+        dR = dataset[index]["dR"].double().numpy()
+        R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
+        assert np.allclose(dR, R_r @ R_q.T, atol=1e-6)
+        assert np.isclose(rotation_angle_deg(dR), dataset.pairs["angle_deg"][index], atol=1e-3)

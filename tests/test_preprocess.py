@@ -1,0 +1,146 @@
+"""sacpose.preprocess: in-plane turn folded into R, square crop, resize and pad, background."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view, rot_z,
+                                rotation_about, warp)
+from tests.synthetic_views import intrinsics, look_at
+
+N = 96
+
+
+def project(K, R, t, X):
+    x = K @ (R @ X + t)
+    return x[:2] / x[2]
+
+
+def blob(size, centre, sigma=1.5):
+    """(size, size) uint8 Gaussian spot centred on continuous point ``centre`` (pixel centres at +0.5)."""
+    v, u = np.mgrid[0:size, 0:size] + 0.5
+    return np.round(255 * np.exp(-((u - centre[0]) ** 2 + (v - centre[1]) ** 2) / (2 * sigma ** 2))).astype(np.uint8)
+
+
+def centroid(channel):
+    v, u = np.mgrid[0:channel.shape[0], 0:channel.shape[1]] + 0.5
+    w = channel.astype(np.float64)
+    return np.array([(u * w).sum() / w.sum(), (v * w).sum() / w.sum()])
+
+
+@pytest.fixture
+def camera():
+    position = np.array([1.2, -0.9, 0.7])
+    R = look_at(position)
+    return intrinsics(N), R, -R @ position
+
+
+def test_rotation_about_matches_opencv():
+    ours = rotation_about(33.0, (48.0, 40.0))[:2]
+    assert np.allclose(ours, cv2.getRotationMatrix2D((48.0, 40.0), 33.0, 1.0))
+    # 90 deg counter-clockwise on screen: a point right of the centre goes up (smaller v)
+    assert np.allclose(rotation_about(90.0, (0.0, 0.0)) @ [1, 0, 1], [0, -1, 1])
+
+
+@pytest.mark.parametrize("theta", [37.0, -120.0, 180.0])
+def test_inplane_turn_of_image_is_folded_into_R(camera, theta):
+    """Turn the image, turn the label: the marker projects where the turned image shows it."""
+    K, R, t = camera
+    X = np.array([0.25, -0.1, 0.3])
+    u = project(K, R, t, X)
+    turned = warp(blob(N, u), rotation_about(theta, (N / 2, N / 2)), N)
+    R_turned, t_turned = fold_inplane(R, theta), rot_z(-theta) @ t
+    expected = project(K, R_turned, t_turned, X)
+    assert np.linalg.norm(centroid(turned) - expected) < 0.05
+    assert np.allclose(R_turned @ R_turned.T, np.eye(3)) and np.isclose(np.linalg.det(R_turned), 1)
+    if abs(theta) != 180:  # the other sign is far off (at 180 deg both signs agree)
+        wrong = project(K, rot_z(theta) @ R, rot_z(theta) @ t, X)
+        assert np.linalg.norm(centroid(turned) - wrong) > 5
+
+
+def test_turned_crop_puts_marker_where_the_folded_label_projects(camera):
+    """The full prepare_view (turn, crop around the turned mask, resize): marker lands on the label."""
+    K, R, t = camera
+    X = np.array([0.05, 0.1, -0.05])
+    u = project(K, R, t, X)
+    rgba = np.zeros((N, N, 4), np.uint8)
+    v_idx, u_idx = np.mgrid[0:N, 0:N] + 0.5
+    body = ((u_idx - u[0] - 6) / 22) ** 2 + ((v_idx - u[1] + 3) / 11) ** 2 < 1  # an off-centre ellipse
+    rgba[..., 3] = body * 255
+    rgba[..., 0] = body * 60
+    rgba[..., 1] = blob(N, u) * body  # the marker, inside the object
+    theta = 65.0
+    image, mask, transform = prepare_view(rgba, 64, theta_deg=theta)
+    turn = rotation_about(theta, (N / 2, N / 2))
+    label = project(K, fold_inplane(R, theta), rot_z(-theta) @ t, X)  # turned image coords from the label
+    expected = (transform @ np.linalg.inv(turn) @ [*label, 1])[:2]  # the crop part of the transform
+    found = centroid(image[1].numpy() * (image[1].numpy() > 0.2))
+    assert np.linalg.norm(found - expected) < 0.3
+    # the crop is the square box of the turned mask: it touches two opposite sides of the output
+    rows, cols = np.nonzero(mask[0].numpy())
+    assert (cols.min() <= 1 and cols.max() >= 62) or (rows.min() <= 1 and rows.max() >= 62)
+
+
+def test_square_box_resize_and_pad_keeps_aspect():
+    rgba = np.zeros((64, 64, 4), np.uint8)
+    rgba[20:30, 10:50] = (200, 100, 50, 255)  # 40 x 10 px object
+    image, mask, transform = prepare_view(rgba, 32)
+    rows, cols = np.nonzero(mask[0].numpy())
+    assert (cols.min(), cols.max()) == (0, 31)  # long side fills the output
+    assert (rows.min(), rows.max()) == (12, 19)  # 10 px * 0.8 = 8 rows, centred (padding above and below)
+    assert np.allclose(transform @ [30, 25, 1], [16, 16, 1])  # box centre to the output centre
+    assert image.dtype == mask.dtype == torch.float32
+    assert tuple(image.shape) == (3, 32, 32) and tuple(mask.shape) == (1, 32, 32)
+    assert np.allclose(image[:, 16, 16].numpy(), np.array([200, 100, 50]) / 255, atol=1e-6)
+    assert image[:, 2, 16].abs().sum() == 0  # padding is black without a background
+    assert set(np.unique(mask.numpy())) <= {0.0, 1.0}
+
+
+def test_mask_outline_is_pixel_exact_and_offset():
+    mask = np.zeros((20, 20), np.uint8)
+    mask[3:7, 5:12] = 1
+    outline = mask_outline(mask, offset=(100, 200))
+    assert np.allclose(outline.min(0), [105, 203]) and np.allclose(outline.max(0), [112, 207])
+    assert mask_outline(np.zeros((5, 5), np.uint8)).shape == (0, 2)
+
+
+def test_stored_crop_with_offset_equals_full_image():
+    rng = np.random.default_rng(0)
+    full = np.zeros((80, 80, 4), np.uint8)
+    full[30:55, 20:70, :3] = rng.integers(0, 256, (25, 50, 3))
+    full[30:55, 20:70, 3] = 255
+    crop = full[30:55, 20:70].copy()
+    for theta in (0.0, 41.0):
+        a = prepare_view(full, 48, theta_deg=theta)
+        b = prepare_view(crop, 48, image_size=80, theta_deg=theta, offset=(20, 30))
+        assert np.array_equal(a[0].numpy(), b[0].numpy()) and np.array_equal(a[1].numpy(), b[1].numpy())
+
+
+def test_empty_mask_boxes_the_whole_image():
+    transform = crop_transform(np.zeros((0, 2)), 32, image_size=64)
+    assert np.allclose(transform @ [0, 0, 1], [0, 0, 1]) and np.allclose(transform @ [64, 64, 1], [32, 32, 1])
+
+
+def test_background_goes_behind_the_mask_only():
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[2:6, 2:6] = (255, 0, 0, 255)
+    background = np.full((8, 8, 3), (0, 0, 255), np.uint8)
+    out, alpha = composite(rgba, background)
+    assert out.shape == (3, 8, 8) and out.dtype == np.float32 and np.array_equal(alpha, rgba[..., 3])
+    assert np.allclose(out[:, 3, 3], [1, 0, 0]) and np.allclose(out[:, 0, 0], [0, 0, 1])
+    assert out.min() >= 0 and out.max() <= 1
+    soft = rgba // 2
+    soft[..., 3] += 1  # coverage 128/255 at the object: premultiplied colour 127 over the background
+    half, _ = composite(soft, background)
+    assert np.allclose(half[:, 3, 3], [127 / 255, 0, 127 / 255], atol=0.01)
+    plain, _ = composite(rgba)
+    assert np.allclose(plain[:, 0, 0], 0) and np.allclose(plain[:, 3, 3], [1, 0, 0])
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="rgba must be"):
+        prepare_view(np.zeros((8, 8, 3), np.uint8), 8)
+    with pytest.raises(ValueError, match="background must be"):
+        prepare_view(np.zeros((8, 8, 4), np.uint8), 8, background=np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="R must have shape"):
+        fold_inplane(np.eye(2), 10.0)
