@@ -112,3 +112,10 @@ evaluate:
   angle_bin_deg: 15.0
   baselines: [identity, sift]
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
+
+gate:  # regression gate of scheduled retraining: python -m pipeline.gate
+  baseline: reference/baseline_eval.json  # committed reference metrics
+  split: test
+  method: sacpose
+  max_mae_increase_deg: 3.0
+  max_acc30_drop: 0.05

@@ -79,6 +79,17 @@ class EvaluateConfig:
 
 
 @dataclass(frozen=True)
+class GateConfig:
+    """The regression gate of scheduled retraining (``python -m pipeline.gate``)."""
+
+    baseline: str = field(default="reference/baseline_eval.json", metadata={"help": "committed reference metrics"})
+    split: str = "test"
+    method: str = "sacpose"
+    max_mae_increase_deg: float = field(default=3.0, metadata={"min": 0.0})
+    max_acc30_drop: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0})
+
+
+@dataclass(frozen=True)
 class Params:
     """Every setting and seed of the pipeline, one section per stage."""
 
@@ -90,6 +101,7 @@ class Params:
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
+    gate: GateConfig = GateConfig()
 
 
 def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:
