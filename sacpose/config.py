@@ -95,7 +95,8 @@ class LossConfig:
     alpha: float = _f(0.3, 0.0, 10.0, "confidence regulariser alpha in c e - alpha log c")
     rec_pixel_weight: float = _f(5.0, 0.0, 1e3, "lambda_1: masked pixel MSE inside L_rec")
     rec_perceptual_weight: float = _f(1.0, 0.0, 1e3, "lambda_2: VGG19 perceptual term inside L_rec")
-    vgg_weights: Optional[str] = _f(None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
+    vgg_weights: Optional[str] = _f(
+        None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
 
 
 # Named presets: the fields each one changes from ModelConfig's defaults.

@@ -1,0 +1,162 @@
+"""Cost of the SAC-Pose model: parameters, MACs per pair, CPU inference latency and train step time.
+
+Variants: the `default` and `croco_vitb` presets, each also with the ablations keypoints=dense,
+regression=dense and regression=global. The default preset, measured in the same run, is the
+baseline of every ratio. MACs are counted with torch.utils.flop_counter.FlopCounterMode
+(MACs = FLOPs / 2; matmuls, convolutions and attention) for
+  - inference: predict_rotation on one pair (both images encoded, query side regressed, no decoder),
+  - train forward: the symmetric forward with reconstructions that compute_losses runs.
+The paper reports 50.05 GMACs for its CroCo ViT-B model at N_kpt = 48 (48.52 / 49.28 / 50.82 at
+16 / 32 / 64); `croco_vitb_gmacs_by_n_kpt` gives ours.
+
+    python bench/model.py [--out metrics/bench_model.json] [--threads 2] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sacpose import SACPose, model_preset, random_rotations  # noqa: E402
+
+ABLATIONS = {"": {}, "+keypoints=dense": dict(keypoints="dense"),
+             "+regression=dense": dict(regression="dense"), "+regression=global": dict(regression="global")}
+PAPER_GMACS = {16: 48.52, 32: 49.28, 48: 50.05, 64: 50.82}
+BASELINE = "default"
+
+
+def make_batch(B: int, S: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {"query": torch.rand(B, 3, S, S, generator=g), "ref": torch.rand(B, 3, S, S, generator=g),
+            "query_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(),
+            "ref_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(), "dR": random_rotations(B, g)}
+
+
+def count_macs(fn) -> float:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 2
+
+
+class Subject:
+    """One variant under measurement: its model, a one-pair input and a training batch."""
+
+    def __init__(self, preset: str, overrides: dict, train_batch: int, infer_calls: int, train_calls: int):
+        self.preset, self.overrides, self.train_batch = preset, overrides, train_batch
+        self.infer_calls, self.train_calls = infer_calls, train_calls
+        self.model = SACPose(model_preset(preset, **overrides))
+        S = self.model.cfg.image_size
+        self.one, self.batch = make_batch(1, S), make_batch(train_batch, S)
+        self.latency_s: list[float] = []
+        self.step_s: list[float] = []
+
+    def infer(self) -> None:
+        self.model.eval()
+        self.model.predict_rotation(self.one["query"], self.one["ref"])
+
+    def train_step(self, opt: torch.optim.Optimizer) -> None:
+        self.model.train()
+        losses = self.model.compute_losses(self.batch)
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        opt.step()
+
+    def time_round(self) -> None:
+        """A few timed calls of each; a fresh AdamW per round (its state is freed afterwards)."""
+        self.infer()  # warm-up
+        for _ in range(self.infer_calls):
+            self.latency_s.append(timed(self.infer))
+        opt = torch.optim.AdamW(self.model.parameters(), lr=1e-6)
+        self.train_step(opt)  # warm-up, allocates the optimizer state
+        for _ in range(self.train_calls):
+            self.step_s.append(timed(lambda: self.train_step(opt)))
+        self.model.zero_grad(set_to_none=True)
+
+    def static(self) -> dict[str, float]:
+        self.model.eval()
+        macs_inf = count_macs(lambda: self.model.predict_rotation(self.one["query"], self.one["ref"]))
+        with torch.no_grad():
+            macs_train = count_macs(lambda: self.model(self.one["query"], self.one["ref"], symmetric=True))
+        return {"params_M": sum(p.numel() for p in self.model.parameters()) / 1e6,
+                "gmacs_inference_per_pair": macs_inf / 1e9, "gmacs_train_forward_per_pair": macs_train / 1e9}
+
+    def summary(self) -> dict[str, float]:
+        step = min(self.step_s)
+        return {"preset": self.preset, "overrides": self.overrides, **self.static(),
+                "cpu_latency_ms_per_pair": 1e3 * min(self.latency_s),
+                "cpu_latency_ms_per_pair_median": 1e3 * statistics.median(self.latency_s),
+                "train_batch": self.train_batch, "train_step_s": step,
+                "train_step_s_median": statistics.median(self.step_s), "train_pairs_per_s": self.train_batch / step,
+                "timed_calls": {"inference": len(self.latency_s), "train_step": len(self.step_s)}}
+
+
+def timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="metrics/bench_model.json")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    # preset -> (train batch, inference calls per round, train steps per round)
+    plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
+    subjects = {preset + suffix: Subject(preset, kw, *plan)
+                for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
+    for r in range(args.rounds):  # interleaved, so load from other processes hits every variant alike
+        for name, subject in subjects.items():
+            subject.time_round()
+        print(f"round {r + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
+    variants = {name: subject.summary() for name, subject in subjects.items()}
+    del subjects
+    base = variants[BASELINE]
+    for v in variants.values():
+        v["ratio_to_default"] = {k: v[k] / base[k] for k in
+                                 ("params_M", "gmacs_inference_per_pair", "cpu_latency_ms_per_pair", "train_step_s")}
+    by_kpt = {}
+    for n in PAPER_GMACS:
+        model = SACPose(model_preset("croco_vitb", n_kpt=n)).eval()
+        one = make_batch(1, 224)
+        by_kpt[n] = count_macs(lambda: model.predict_rotation(one["query"], one["ref"])) / 1e9
+    result = {
+        "baseline": BASELINE, "device": "cpu", "cpu": platform.processor() or platform.machine(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "load_avg_1min_at_end": os.getloadavg()[0],
+        "timing": "wall time, minimum over all timed calls (median beside it), variants interleaved over "
+                  "rounds on a shared CPU; latency = predict_rotation on one pair; "
+                  "train step = compute_losses + backward + AdamW step on train_batch pairs",
+        "configs": {p: asdict(model_preset(p)) for p in plans},
+        "variants": variants,
+        "croco_vitb_gmacs_by_n_kpt": by_kpt, "paper_gmacs_by_n_kpt": PAPER_GMACS,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print("\n| variant | params (M) | GMACs/pair inf | GMACs/pair train fwd | CPU latency ms/pair "
+          "| train step s (batch) | pairs/s | latency x default |\n|---|---|---|---|---|---|---|---|")
+    for name, v in variants.items():
+        print(f"| {name} | {v['params_M']:.2f} | {v['gmacs_inference_per_pair']:.3f} | "
+              f"{v['gmacs_train_forward_per_pair']:.3f} | {v['cpu_latency_ms_per_pair']:.1f} | "
+              f"{v['train_step_s']:.3f} ({v['train_batch']}) | {v['train_pairs_per_s']:.1f} | "
+              f"{v['ratio_to_default']['cpu_latency_ms_per_pair']:.1f} |")
+    print("croco_vitb GMACs by n_kpt (ours vs paper):",
+          {n: (round(by_kpt[n], 2), PAPER_GMACS[n]) for n in PAPER_GMACS})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,102 @@
+"""Feature extractor: a ViT with patch size 16 and 2D RoPE, CroCo v2 compatible (paper sec. 3.2).
+
+Images come in as RGB in [0, 1]; ImageNet normalisation happens inside. Parameter names equal
+CroCo's encoder (`patch_embed.proj`, `enc_blocks.<i>.*`, `enc_norm`), so `load_croco_weights`
+loads the encoder of a CroCo checkpoint by name (its decoder keys are ignored) and raises a
+ValueError naming every missing, unexpected or mis-shaped key when the file does not fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from .attention import Block, layer_norm
+from .config import ModelConfig
+from .rope import RoPE2D, grid_positions
+
+log = logging.getLogger(__name__)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# CroCo pre-training parts that are not the encoder: present in its checkpoints, not used here.
+CROCO_DECODER_PREFIXES = ("decoder_embed.", "dec_blocks.", "dec_norm.", "mask_token", "prediction_head.")
+
+
+class PatchEmbed(nn.Module):
+    """(B, 3, S, S) -> (B, N, C) with N = (S / p)^2 tokens in row-major order."""
+
+    def __init__(self, patch_size: int, dim: int):
+        super().__init__()
+        self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.proj(img).flatten(2).transpose(1, 2)  # (B, N, C)
+
+
+class ViTBackbone(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.image_size, self.grid = cfg.image_size, cfg.grid_size
+        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.embed_dim)
+        self.enc_blocks = nn.ModuleList(
+            [Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
+        self.enc_norm = layer_norm(cfg.embed_dim)
+        self.rope = RoPE2D(cfg.embed_dim // cfg.num_heads, cfg.rope_base)
+        self.register_buffer("pos", grid_positions(self.grid, self.grid), persistent=False)  # (N, 2) (y, x)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C)."""
+        if img.shape[-3:] != (3, self.image_size, self.image_size):
+            raise ValueError(f"backbone expects (B, 3, {self.image_size}, {self.image_size}) images, "
+                             f"got {tuple(img.shape)}")
+        x = self.patch_embed((img - self.mean) / self.std)  # (B, N, C)
+        rope = self.rope(self.pos)  # once per forward, shared by every block
+        for blk in self.enc_blocks:
+            x = blk(x, rope)
+        return self.enc_norm(x)  # (B, N, C)
+
+
+def _read_state_dict(path: str) -> dict[str, torch.Tensor]:
+    """A checkpoint's tensors: a raw state dict or one under 'model' / 'state_dict' (CroCo: 'model')."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"model.backbone_weights={path!r}: no such file")
+    # weights_only loading; CroCo checkpoints also pickle their argparse.Namespace of arguments.
+    with torch.serialization.safe_globals([argparse.Namespace]):
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("model", "state_dict"):
+        if isinstance(ckpt, dict) and isinstance(ckpt.get(key), dict):
+            ckpt = ckpt[key]
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"model.backbone_weights={path!r}: expected a state dict, got {type(ckpt).__name__}")
+    return {k.removeprefix("module."): v for k, v in ckpt.items() if isinstance(v, torch.Tensor)}
+
+
+def _names(keys: list[str], limit: int = 20) -> str:
+    more = f" ... (+{len(keys) - limit} more)" if len(keys) > limit else ""
+    return ", ".join(keys[:limit]) + more
+
+
+def load_croco_weights(backbone: ViTBackbone, path: str) -> None:
+    """Load a CroCo (v2, RoPE) checkpoint's encoder into `backbone`; raise ValueError if it does not fit."""
+    state = {k: v for k, v in _read_state_dict(path).items() if not k.startswith(CROCO_DECODER_PREFIXES)}
+    own = backbone.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    mis_shaped = sorted(f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                        for k in set(own) & set(state) if state[k].shape != own[k].shape)
+    if missing or unexpected or mis_shaped:
+        raise ValueError(
+            f"model.backbone_weights={path!r} does not fit the backbone "
+            f"(embed_dim/depth/num_heads/patch_size must match the checkpoint):\n"
+            f"  missing keys ({len(missing)}): {_names(missing)}\n"
+            f"  unexpected keys ({len(unexpected)}): {_names(unexpected)}\n"
+            f"  mis-shaped keys ({len(mis_shaped)}): {_names(mis_shaped)}")
+    backbone.load_state_dict(state, strict=True)
+    log.info("backbone: loaded %d CroCo tensors from %s", len(state), path)

@@ -1,0 +1,91 @@
+"""Heads from refined query-keypoint features to the relative rotation (paper sec. 3.4-3.5).
+
+correspondence (paper):
+  pseudo-depth d = 3 + tanh(MLP_depth(f)) in (2, 4);
+  query-frame point x^Q = normalise([x, y, d]) with x = 2u - 1 (right), y = 2v - 1 (down): the
+    OpenCV camera axes (x right, y down, z forward), so x^Q lives in query-camera coordinates
+    and the ground truth reference-frame point is dR_gt @ x^Q with dR_gt = R_ref @ R_query^T;
+  reference-frame point and confidence: [x^R, logit c] = MLP_ref([f, PE(x^Q)]), c = sigmoid;
+  dR = wSVD(x^Q -> x^R, weights c).
+dense (ablation 'Dense Reg.'): every keypoint regresses a 6D rotation; dR = GS(mean of the 6D).
+global (ablation 'Global Reg.'): one 6D rotation from the mean-pooled keypoint features.
+Every head maps (features (B, K, C), uv (B, K, 2)) to a dict with at least "dR" (B, 3, 3).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .attention import Mlp
+from .config import ModelConfig
+from .geometry import rotation_6d_to_matrix, weighted_svd_rotation
+
+DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
+IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """(..., 3) -> (..., 3 + 6 n_freqs): [x, sin(2^k pi x), cos(2^k pi x)] for k < n_freqs."""
+    freqs = (2.0 ** torch.arange(n_freqs, dtype=x.dtype, device=x.device)) * math.pi  # (F,)
+    ang = (x[..., None] * freqs).flatten(-2)  # (..., 3F)
+    return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
+
+
+def lift_to_query_frame(uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """uv (B, K, 2) in [0, 1], depth (B, K) -> x^Q = normalise([2u - 1, 2v - 1, d]) (B, K, 3)."""
+    xy = 2.0 * uv - 1.0  # (B, K, 2) x right, y down
+    return F.normalize(torch.cat([xy, depth[..., None]], dim=-1), dim=-1)
+
+
+def _start_at(mlp: Mlp, bias: tuple[float, ...]) -> Mlp:
+    """Start an MLP's output near `bias`: output weights scaled by 0.01 (not 0, so gradients flow)."""
+    with torch.no_grad():
+        mlp.fc2.weight.mul_(0.01)
+        mlp.fc2.bias.copy_(torch.tensor(bias))
+    return mlp
+
+
+class CorrespondenceHead(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        C = cfg.embed_dim
+        self.pe_freqs, self.confidence = cfg.pe_freqs, cfg.confidence
+        self.depth = Mlp(C, C, 1)  # MLP_depth
+        self.ref = Mlp(C + 3 + 6 * cfg.pe_freqs, C, 4 if cfg.confidence else 3)  # MLP_ref
+
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+        depth = DEPTH_CENTER + DEPTH_HALF_RANGE * torch.tanh(self.depth(feats)[..., 0])  # (B, K)
+        x_q = lift_to_query_frame(uv, depth)  # (B, K, 3) query frame
+        out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
+        x_r = out[..., :3]  # (B, K, 3) reference frame
+        conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)
+        dR = weighted_svd_rotation(x_q, x_r, conf)  # (B, 3, 3): x_r ~ dR @ x_q
+        return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": depth}
+
+
+class DenseRegressionHead(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.mlp = _start_at(Mlp(cfg.embed_dim, cfg.embed_dim, 6), IDENTITY_6D)
+
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+        d6 = self.mlp(feats)  # (B, K, 6) one rotation per keypoint
+        return {"dR": rotation_6d_to_matrix(d6.mean(dim=1))}  # (B, 3, 3)
+
+
+class GlobalRegressionHead(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.mlp = _start_at(Mlp(cfg.embed_dim, cfg.embed_dim, 6), IDENTITY_6D)
+
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"dR": rotation_6d_to_matrix(self.mlp(feats.mean(dim=1)))}  # (B, 3, 3)
+
+
+def build_pose_head(cfg: ModelConfig) -> nn.Module:
+    return {"correspondence": CorrespondenceHead, "dense": DenseRegressionHead,
+            "global": GlobalRegressionHead}[cfg.regression](cfg)

@@ -1,0 +1,86 @@
+"""Training losses (paper eq. 5, 8, 12-13, 17-18; weights from LossConfig).
+
+L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + pts_weight L_pts
+- L_pts = mean_i(c_i e_i - alpha log c_i), e_i = 1/2 (||x^R - sg(t)||^2 + ||sg(x^R) - t||^2),
+  t = dR_gt x^Q: the first term trains the reference point, the second the query point (depth).
+- L_rot = ||6D(dR) - 6D(dR_gt)||_1 (sum over the 6 numbers, mean over the batch).
+- L_mask = BCE(M_q, M_q^gt) + BCE(M_r, M_r^gt) (per-pixel BCE on logits, mean per image side).
+- L_rec(image) = rec_pixel_weight * masked MSE + rec_perceptual_weight * VGG19 distance of the
+  masked images (the foreground is what is reconstructed).
+With symmetric training every direction-wise tensor is stacked [query-as-query; ref-as-query]
+and L_rot, L_pts are means over both directions.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import LossConfig
+from .geometry import angular_error_deg, matrix_to_rotation_6d
+
+
+def points_loss(points_ref: torch.Tensor, points_query: torch.Tensor, dR_gt: torch.Tensor,
+                conf: torch.Tensor, alpha: float) -> torch.Tensor:
+    """points (B, K, 3), dR_gt (B, 3, 3), conf (B, K) in (0, 1] -> scalar L_pts."""
+    target = points_query @ dR_gt.mT  # (B, K, 3): rows x_gt^R = dR_gt x^Q
+    e = 0.5 * ((points_ref - target.detach()).square().sum(-1)
+               + (points_ref.detach() - target).square().sum(-1))  # (B, K)
+    return (conf * e - alpha * torch.log(conf.clamp_min(1e-12))).mean()
+
+
+def rotation_loss(dR: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3), (B, 3, 3) -> scalar L1 distance of the 6D representations."""
+    return (matrix_to_rotation_6d(dR) - matrix_to_rotation_6d(dR_gt)).abs().sum(-1).mean()
+
+
+def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """logits, target (B, 1, S, S) -> scalar mean BCE."""
+    return F.binary_cross_entropy_with_logits(logits, target)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """pred, target (B, 3, S, S), mask (B, 1, S, S) -> mean squared error over foreground pixels."""
+    err = (pred - target).square() * mask  # (B, 3, S, S)
+    return err.sum() / (3.0 * mask.sum() + 1e-6)
+
+
+def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cfg: LossConfig,
+                        perceptual: Optional[nn.Module] = None) -> torch.Tensor:
+    """L_rec of one image side: (B, 3, S, S) reconstructions vs images, (B, 1, S, S) masks."""
+    loss = cfg.rec_pixel_weight * masked_mse(pred, target, mask)
+    if perceptual is not None:
+        loss = loss + cfg.rec_perceptual_weight * perceptual(pred * mask, target * mask)
+    return loss
+
+
+def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.Tensor,
+               dR_gt: torch.Tensor, cfg: LossConfig, perceptual: Optional[nn.Module] = None
+               ) -> dict[str, torch.Tensor]:
+    """Every loss term of a symmetric forward.
+
+    out: SACPose outputs with image-side tensors stacked (2B, ...) [query; ref] and direction-wise
+    tensors stacked (2B, ...) [query-as-query; ref-as-query]; images (2B, 3, S, S), masks
+    (2B, 1, S, S), dR_gt (2B, 3, 3) = [R_ref R_q^T; R_q R_ref^T].
+    Returns the weighted total "loss", the unweighted terms and "rot_error_deg" (no grad,
+    query-as-query direction).
+    """
+    B = images.shape[0] // 2
+    zero = images.new_zeros(())
+    rec = zero
+    if "recon" in out:
+        rec = sum(reconstruction_loss(out["recon"][s], images[s], masks[s], cfg, perceptual)
+                  for s in (slice(0, B), slice(B, None)))
+    mask = mask_loss(out["mask_logits"][:B], masks[:B]) + mask_loss(out["mask_logits"][B:], masks[B:])
+    rot = rotation_loss(out["dR"], dR_gt)
+    pts = zero
+    if "points_ref" in out:
+        pts = points_loss(out["points_ref"], out["points_query"], dR_gt, out["confidence"], cfg.alpha)
+    loss = cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
+    with torch.no_grad():
+        err = angular_error_deg(out["dR"][:B], dR_gt[:B]).mean()
+    return {"loss": loss, "rec": rec.detach(), "mask": mask.detach(), "rot": rot.detach(),
+            "pts": pts.detach(), "rot_error_deg": err}

@@ -1,0 +1,98 @@
+"""SAC-Pose: relative rotation of an unseen object from a query and a reference image.
+
+    images -> ViT backbone -> feature interaction -> mask head (F' = F (.) M)
+           -> keypoint extraction -> [reconstruction decoder]
+           -> correspondence estimation (query keypoints attend to reference keypoints)
+           -> heads (x^Q, x^R, c) -> wSVD -> dR (maps query-camera to reference-camera coordinates)
+
+Batch layout: both images of a pair go through the shared network stacked on the batch axis,
+query images first. Outputs on image-side tensors are (2B, ...) = [query images; reference
+images]. Direction-wise outputs (dR, points, confidence) are (B, ...) for the query acting as
+query, or (2B, ...) = [query as query; reference as query] with `symmetric=True` (training).
+"""
+
+from __future__ import annotations
+
+import logging
+import torch
+import torch.nn as nn
+
+from .backbone import ViTBackbone, load_croco_weights
+from .config import LossConfig, ModelConfig
+from .correspondence import CorrespondenceEstimator
+from .decoder import ReconstructionDecoder
+from .heads import build_pose_head
+from .interaction import FeatureInteraction, swap_pair
+from .keypoints import build_keypoint_extractor
+from .losses import total_loss
+from .mask_head import MaskHead
+from .perceptual import build_perceptual
+from .rope import positions_to_uv
+
+log = logging.getLogger(__name__)
+
+
+class SACPose(nn.Module):
+    def __init__(self, cfg: ModelConfig = ModelConfig(), loss: LossConfig = LossConfig()):
+        super().__init__()
+        self.cfg, self.loss_cfg = cfg, loss
+        self.backbone = ViTBackbone(cfg)
+        self.interaction = FeatureInteraction(cfg)
+        self.mask_head = MaskHead(cfg)
+        self.keypoints = build_keypoint_extractor(cfg)
+        self.decoder = ReconstructionDecoder(cfg)
+        self.correspondence = CorrespondenceEstimator(cfg)
+        self.pose_head = build_pose_head(cfg)
+        self.perceptual = build_perceptual(loss)  # None unless loss.vgg_weights is set
+        grid_uv = positions_to_uv(self.backbone.pos, cfg.grid_size, cfg.grid_size)
+        self.register_buffer("grid_uv", grid_uv, persistent=False)  # (N, 2) patch centres (u, v)
+        if cfg.backbone_weights:
+            load_croco_weights(self.backbone, cfg.backbone_weights)
+        else:
+            log.info("backbone randomly initialised (model.backbone_weights not set)")
+
+    def forward(self, query_img: torch.Tensor, ref_img: torch.Tensor, symmetric: bool = False,
+                reconstruct: bool = True) -> dict[str, torch.Tensor]:
+        """query_img, ref_img (B, 3, S, S) RGB in [0, 1] -> dict of outputs (layout: module doc).
+
+        mask_logits (2B, 1, S, S); keypoints (2B, K, 2) as (u, v) in [0, 1]; heatmap (2B, K, N)
+        (learned keypoints); recon (2B, 3, S, S) if reconstruct; dR (D, 3, 3); for
+        regression=correspondence also points_query, points_ref (D, K, 3), confidence (D, K),
+        depth (D, K); D = 2B if symmetric else B.
+        """
+        B = query_img.shape[0]
+        pos = self.backbone.pos
+        x = self.backbone(torch.cat([query_img, ref_img], dim=0))  # (2B, N, C)
+        x = self.interaction(x, pos)  # (2B, N, C)
+        mask_logits, patch_mask = self.mask_head(x, pos)  # (2B, 1, S, S), (2B, N, 1)
+        x = x * patch_mask  # F' = F^(L) (.) M, each image with its own mask
+        kp = self.keypoints(x, self.grid_uv)  # uv (2B, K, 2), features (2B, K, C)
+        out = {"mask_logits": mask_logits, "keypoints": kp.uv}
+        if kp.heatmap is not None:
+            out["heatmap"] = kp.heatmap
+        if reconstruct:
+            out["recon"] = self.decoder(kp.uv, kp.features, self.grid_uv)  # (2B, 3, S, S)
+        f_q, uv_q, f_r, uv_r = kp.features, kp.uv, swap_pair(kp.features), swap_pair(kp.uv)
+        if not symmetric:  # inference: only the query image acts as query
+            f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]
+        f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (D, K, C)
+        out.update(self.pose_head(f_hat, uv_q))  # dR (D, 3, 3), points, confidence
+        return out
+
+    @torch.no_grad()
+    def predict_rotation(self, query_img: torch.Tensor, ref_img: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) x 2 -> dR (B, 3, 3) mapping query-camera to reference-camera coordinates."""
+        return self(query_img, ref_img, symmetric=False, reconstruct=False)["dR"]
+
+    def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Symmetric training step: both images act as query. Returns "loss" and logged terms.
+
+        batch: query, ref (B, 3, S, S) in [0, 1]; query_mask, ref_mask (B, 1, S, S) in {0, 1};
+        dR (B, 3, 3) = R_ref @ R_query^T.
+        """
+        out = self(batch["query"], batch["ref"], symmetric=True)
+        images = torch.cat([batch["query"], batch["ref"]], dim=0)  # (2B, 3, S, S)
+        masks = torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0)  # (2B, 1, S, S)
+        dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
+        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual)
+

@@ -1,0 +1,244 @@
+"""SACPose behaviour: shapes of both presets, gradient flow, ablation switches, weight loading."""
+
+import argparse
+import logging
+from dataclasses import replace
+
+import pytest
+import torch
+
+from sacpose import LossConfig, ModelConfig, SACPose, model_preset, random_rotations
+from sacpose.backbone import ViTBackbone
+from sacpose.heads import lift_to_query_frame
+from sacpose.losses import points_loss
+from sacpose.perceptual import VGG19_LAYOUT, _conv_indices
+
+# Small enough for fast forward+backward, large enough to hold every module of the paper.
+TINY = ModelConfig(embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
+                   n_kpt=8, keypoint_depth=1, keypoint_heads=2, correspondence_depth=1,
+                   correspondence_heads=2, decoder_dim=16)
+
+
+def make_batch(B: int, S: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"query": torch.rand(B, 3, S, S, generator=g), "ref": torch.rand(B, 3, S, S, generator=g),
+            "query_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(),
+            "ref_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(),
+            "dR": random_rotations(B, g)}
+
+
+def params_without_grad(model: torch.nn.Module) -> list[str]:
+    return [n for n, p in model.named_parameters()
+            if p.requires_grad and (p.grad is None or not torch.any(p.grad != 0))]
+
+
+def is_rotation(R: torch.Tensor) -> bool:
+    eye = torch.eye(3).expand_as(R)
+    det = torch.linalg.det(R)
+    return torch.allclose(R @ R.mT, eye, atol=1e-4) and torch.allclose(det, torch.ones_like(det), atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- config
+
+def test_presets_are_data_over_one_builder():
+    assert model_preset("default") == ModelConfig()
+    croco = model_preset("croco_vitb")
+    assert (croco.embed_dim, croco.depth, croco.num_heads, croco.image_size, croco.patch_size) == (768, 12, 12, 224, 16)
+    assert model_preset("croco_vitb", n_kpt=16).n_kpt == 16
+    with pytest.raises(ValueError, match="unknown model preset 'vit_huge'"):
+        model_preset("vit_huge")
+
+
+@pytest.mark.parametrize("kwargs, key", [(dict(image_size=72), "model.image_size"),
+                                         (dict(patch_size=12, image_size=96), "model.patch_size"),
+                                         (dict(keypoint_heads=3), "model.keypoint_heads")])
+def test_config_invariants_name_the_key(kwargs, key):
+    with pytest.raises(ValueError, match=key):
+        ModelConfig(**kwargs)
+
+
+# ----------------------------------------------------------------------------- shapes
+
+def check_shapes(out, B, K, S, N, D):
+    assert out["mask_logits"].shape == (2 * B, 1, S, S)
+    assert out["keypoints"].shape == (2 * B, K, 2)
+    assert out["recon"].shape == (2 * B, 3, S, S)
+    assert out["dR"].shape == (D, 3, 3) and is_rotation(out["dR"].detach())
+    assert out["points_query"].shape == out["points_ref"].shape == (D, K, 3)
+    assert out["confidence"].shape == (D, K)
+    assert ((out["keypoints"] >= 0) & (out["keypoints"] <= 1)).all()
+    assert ((out["recon"] >= 0) & (out["recon"] <= 1)).all()
+    if "heatmap" in out:
+        assert out["heatmap"].shape == (2 * B, K, N)
+
+
+def test_forward_shapes_default():
+    cfg = ModelConfig()
+    model = SACPose(cfg)
+    b = make_batch(2, cfg.image_size)
+    check_shapes(model(b["query"], b["ref"]), 2, 48, cfg.image_size, cfg.grid_size ** 2, D=2)
+    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, 48, cfg.image_size, cfg.grid_size ** 2, D=4)
+    model.eval()
+    R = model.predict_rotation(b["query"], b["ref"])
+    assert R.shape == (2, 3, 3) and not R.requires_grad and is_rotation(R)
+
+
+def test_forward_shapes_croco_vitb():
+    cfg = model_preset("croco_vitb")
+    model = SACPose(cfg).eval()
+    b = make_batch(1, 224)
+    with torch.no_grad():
+        out = model(b["query"], b["ref"])
+    check_shapes(out, 1, 48, 224, 196, D=1)
+    assert sum(p.numel() for p in model.backbone.parameters()) == 85_646_592  # ViT-B/16 encoder, no pos embed
+
+
+def test_batch_input_contract_and_symmetric_losses_are_finite():
+    model = SACPose(TINY)
+    losses = model.compute_losses(make_batch(3, TINY.image_size))
+    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "rot_error_deg"}
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert losses["loss"].requires_grad and not losses["rot_error_deg"].requires_grad
+
+
+# ----------------------------------------------------------------------------- gradients
+
+def test_gradients_reach_every_parameter_default():
+    torch.manual_seed(0)
+    model = SACPose(ModelConfig())
+    model.compute_losses(make_batch(2, 64))["loss"].backward()
+    assert params_without_grad(model) == []
+
+
+ABLATIONS = [
+    ("keypoints=dense", dict(keypoints="dense"), {}),
+    ("keypoints=random", dict(keypoints="random"), {}),
+    ("n_kpt=16", dict(n_kpt=16), {}),
+    ("self_attention=false", dict(self_attention=False), {}),
+    ("cross_attention=false", dict(cross_attention=False), {}),
+    ("regression=dense", dict(regression="dense"), {}),
+    ("regression=global", dict(regression="global"), {}),
+    ("confidence=false", dict(confidence=False), {}),
+    ("mask_weight=0", {}, dict(mask_weight=0.0)),
+]
+
+
+@pytest.mark.parametrize("name, model_kw, loss_kw", ABLATIONS, ids=[a[0] for a in ABLATIONS])
+def test_ablation_switch_builds_and_trains(name, model_kw, loss_kw):
+    torch.manual_seed(0)
+    cfg = replace(TINY, **model_kw)
+    model = SACPose(cfg, LossConfig(**loss_kw))
+    b = make_batch(2, cfg.image_size)
+    losses = model.compute_losses(b)
+    losses["loss"].backward()
+    assert torch.isfinite(losses["loss"])
+    assert params_without_grad(model) == []
+    model.eval()
+    R = model.predict_rotation(b["query"], b["ref"])
+    assert R.shape == (2, 3, 3) and is_rotation(R)
+    if model_kw.get("regression", "correspondence") != "correspondence":
+        assert losses["pts"] == 0
+    if model_kw.get("confidence") is False:
+        assert torch.equal(model(b["query"], b["ref"])["confidence"], torch.ones(2, cfg.num_keypoints))
+
+
+def test_random_keypoints_are_fixed_in_eval_and_fresh_in_training():
+    model = SACPose(replace(TINY, keypoints="random"))
+    b = make_batch(1, TINY.image_size)
+    model.eval()
+    assert torch.equal(model(b["query"], b["ref"])["keypoints"], model(b["query"], b["ref"])["keypoints"])
+    model.train()
+    assert not torch.equal(model(b["query"], b["ref"])["keypoints"], model(b["query"], b["ref"])["keypoints"])
+
+
+# ----------------------------------------------------------------------------- convention
+
+def test_query_points_follow_opencv_axes_and_gt_points_zero_the_loss():
+    uv = torch.tensor([[[1.0, 1.0], [0.0, 0.0], [0.5, 0.5]]])  # bottom-right, top-left, centre
+    x_q = lift_to_query_frame(uv, torch.full((1, 3), 3.0))
+    assert (x_q[0, 0] > 0).all() and (x_q[0, 1, :2] < 0).all() and torch.allclose(x_q[0, 2], torch.tensor([0.0, 0, 1]))
+    dR = random_rotations(1, torch.Generator().manual_seed(0))
+    x_r = x_q @ dR.mT  # x^R = dR x^Q: query camera -> reference camera
+    assert points_loss(x_r, x_q, dR, torch.ones(1, 3), alpha=0.3) < 1e-10
+    assert points_loss(x_q @ dR, x_q, dR, torch.ones(1, 3), alpha=0.3) > 1e-3  # transposed dR is wrong
+
+
+# ----------------------------------------------------------------------------- weight files
+
+def croco_checkpoint(cfg: ModelConfig) -> dict:
+    """A fake CroCo pre-training checkpoint: encoder keys of `cfg` plus decoder keys and args."""
+    enc = {k: torch.randn_like(v) for k, v in ViTBackbone(cfg).state_dict().items()}
+    dec = {"decoder_embed.weight": torch.zeros(8, cfg.embed_dim), "dec_blocks.0.attn.qkv.weight": torch.zeros(24, 8),
+           "dec_norm.weight": torch.zeros(8), "mask_token": torch.zeros(1, 1, 8),
+           "prediction_head.weight": torch.zeros(768, 8)}
+    return {"model": {**enc, **dec}, "args": argparse.Namespace(model="CroCoNet()")}
+
+
+def test_croco_weights_load(tmp_path):
+    ckpt = croco_checkpoint(TINY)
+    path = tmp_path / "croco.pth"
+    torch.save(ckpt, path)
+    model = SACPose(replace(TINY, backbone_weights=str(path)))
+    for k, v in model.backbone.state_dict().items():
+        assert torch.equal(v, ckpt["model"][k]), k
+
+
+def test_croco_weights_wrong_keys_and_shapes_raise(tmp_path):
+    ckpt = croco_checkpoint(TINY)
+    sd = ckpt["model"]
+    del sd["enc_blocks.0.attn.qkv.weight"]
+    sd["enc_pos_embed"] = torch.zeros(16, TINY.embed_dim)  # a CroCo v1 (cosine pos embed) key
+    path = tmp_path / "bad.pth"
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match=r"(?s)missing keys \(1\): enc_blocks\.0\.attn\.qkv\.weight"
+                                         r".*unexpected keys \(1\): enc_pos_embed"):
+        SACPose(replace(TINY, backbone_weights=str(path)))
+    wide = croco_checkpoint(replace(TINY, embed_dim=64, num_heads=4))
+    torch.save(wide, path)
+    with pytest.raises(ValueError, match=r"mis-shaped keys \(\d+\): .*"
+                                         r"patch_embed\.proj\.weight: file \(64, 3, 16, 16\)"):
+        SACPose(replace(TINY, backbone_weights=str(path)))
+    with pytest.raises(FileNotFoundError, match="model.backbone_weights"):
+        SACPose(replace(TINY, backbone_weights=str(tmp_path / "missing.pth")))
+
+
+def test_croco_vitb_backbone_has_croco_encoder_names():
+    with torch.device("meta"):
+        sd = ViTBackbone(model_preset("croco_vitb")).state_dict()
+    assert sd["patch_embed.proj.weight"].shape == (768, 3, 16, 16)
+    assert sd["enc_blocks.11.attn.qkv.weight"].shape == (2304, 768)
+    assert sd["enc_blocks.11.mlp.fc1.weight"].shape == (3072, 768)
+    assert set(sd) == {"patch_embed.proj.weight", "patch_embed.proj.bias", "enc_norm.weight", "enc_norm.bias"} | {
+        f"enc_blocks.{i}.{n}" for i in range(12) for n in (
+            "norm1.weight", "norm1.bias", "attn.qkv.weight", "attn.qkv.bias", "attn.proj.weight", "attn.proj.bias",
+            "norm2.weight", "norm2.bias", "mlp.fc1.weight", "mlp.fc1.bias", "mlp.fc2.weight", "mlp.fc2.bias")}
+
+
+def test_backbone_weights_unset_is_logged(caplog):
+    with caplog.at_level(logging.INFO, logger="sacpose"):
+        model = SACPose(TINY)
+    assert model.perceptual is None
+    assert "perceptual loss off: loss.vgg_weights not set" in caplog.text
+    assert "backbone randomly initialised" in caplog.text
+
+
+def test_vgg_perceptual_from_local_file(tmp_path):
+    gen = torch.Generator().manual_seed(0)
+    state = {}
+    for idx, cin, cout in _conv_indices():
+        state[f"features.{idx}.weight"] = torch.randn(cout, cin, 3, 3, generator=gen) * (2.0 / (9 * cin)) ** 0.5
+        state[f"features.{idx}.bias"] = torch.zeros(cout)
+    state["classifier.0.weight"] = torch.zeros(2, 2)  # torchvision extras are ignored
+    path = tmp_path / "vgg19.pth"
+    torch.save(state, path)
+    model = SACPose(TINY, LossConfig(vgg_weights=str(path)))
+    assert model.perceptual is not None and not any("perceptual" in k for k in model.state_dict())
+    assert len([c for c in VGG19_LAYOUT if c != "M"]) == 16
+    b = make_batch(1, TINY.image_size)
+    with_vgg = model.compute_losses(b)["rec"]
+    model.perceptual = None
+    assert with_vgg > model.compute_losses(b)["rec"]  # the perceptual term adds to L_rec
+    del state["features.34.weight"]
+    torch.save(state, path)
+    with pytest.raises(ValueError, match=r"missing keys: \['features\.34\.weight'\]"):
+        SACPose(TINY, LossConfig(vgg_weights=str(path)))
