@@ -17,7 +17,7 @@ import yaml
 from pipeline.config import ParamsError, from_mapping, to_mapping
 from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
-from sacpose.training import TrainConfig
+from sacpose.config import TrainConfig
 
 __all__ = ["Params", "ParamsError", "load_params", "section_digest"]
 

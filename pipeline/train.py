@@ -23,7 +23,7 @@ from pipeline.config import to_mapping
 from pipeline.loader import make_loader
 from pipeline.params import Params, section_digest
 from sacpose.model import SACPose
-from sacpose.training import distributed_context, seed_everything, train
+from sacpose.training import distributed_context, load_checkpoint, seed_everything, train
 
 log = logging.getLogger("pipeline.train")
 SHARDS = Path("data/shards")
@@ -78,7 +78,8 @@ def run(params: Params) -> SACPose:
     live = None
     if rank == 0:
         from dvclive import Live
-        live = Live(dir=str(LIVE_DIR), resume=CHECKPOINT.is_file(), save_dvc_exp=False, dvcyaml=None)
+        resuming = load_checkpoint(CHECKPOINT, fingerprint(params)) is not None
+        live = Live(dir=str(LIVE_DIR), resume=resuming, save_dvc_exp=False, dvcyaml=None)
         live.log_params({"train": to_mapping(cfg), "model": to_mapping(params.model)})
     model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live)
     if rank == 0:

@@ -113,3 +113,32 @@ def model_preset(name: str, **overrides) -> ModelConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r}; allowed: {sorted(PRESETS)}")
     return replace(ModelConfig(), **{**PRESETS[name], **overrides})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
+
+    seed: int = field(default=0, metadata={"min": 0})
+    epochs: int = field(default=10, metadata={"min": 1, "max": 100_000})
+    batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
+    optimizer: Literal["adamw", "adam"] = "adamw"
+    lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})
+    weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
+    # cosine: linear warm-up then cosine to 0; step: x step_gamma every step_epochs (the paper's schedule)
+    schedule: Literal["cosine", "step", "constant"] = "cosine"
+    warmup_steps: int = field(default=50, metadata={"min": 0})
+    step_epochs: int = field(default=200, metadata={"min": 1})
+    step_gamma: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
+    grad_clip: float = field(default=1.0, metadata={"min": 0.0, "help": "max gradient norm; 0 = off"})
+    workers: int = field(default=0, metadata={"min": 0, "max": 64,
+                                              "help": "DataLoader workers; on 2 CPU cores the model, not decoding, is the cost"})
+    augment_inplane_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
+                                                            "help": "per image: in-plane turn U[-180, 180], folded into dR"})
+    augment_background_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
+                                                               "help": "per image: random background behind the mask"})
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
+    deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
+    log_every_steps: int = field(default=10, metadata={"min": 1})
+    max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})

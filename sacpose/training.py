@@ -12,48 +12,19 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Literal
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from .config import TrainConfig
 from .geometry import angular_error_deg
 from .metrics import summarise_errors
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
-
-    seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=10, metadata={"min": 1, "max": 100_000})
-    batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
-    optimizer: Literal["adamw", "adam"] = "adamw"
-    lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})
-    weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
-    # cosine: linear warm-up then cosine to 0; step: x step_gamma every step_epochs (the paper's schedule)
-    schedule: Literal["cosine", "step", "constant"] = "cosine"
-    warmup_steps: int = field(default=50, metadata={"min": 0})
-    step_epochs: int = field(default=200, metadata={"min": 1})
-    step_gamma: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
-    grad_clip: float = field(default=1.0, metadata={"min": 0.0, "help": "max gradient norm; 0 = off"})
-    workers: int = field(default=0, metadata={"min": 0, "max": 64,
-                                              "help": "DataLoader workers; on 2 CPU cores the model, not decoding, is the cost"})
-    augment_inplane_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
-                                                            "help": "per image: in-plane turn U[-180, 180], folded into dR"})
-    augment_background_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
-                                                               "help": "per image: random background behind the mask"})
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
-    deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
-    log_every_steps: int = field(default=10, metadata={"min": 1})
-    max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})
 
 
 class NonFiniteLoss(RuntimeError):
@@ -125,12 +96,19 @@ def save_checkpoint(path: Path, **state) -> None:
 
 
 def load_checkpoint(path: Path, fingerprint: str) -> dict | None:
-    """The checkpoint at ``path`` if it was written by a run with the same ``fingerprint``."""
+    """The checkpoint at ``path`` if an unfinished run with the same ``fingerprint`` wrote it.
+
+    A finished run's checkpoint is not resumed: rerunning a finished stage (``dvc repro
+    --force``) trains again from scratch.
+    """
     if not path.is_file():
         return None
     state = torch.load(path, map_location="cpu", weights_only=False)
     if state.get("fingerprint") != fingerprint:
         log.warning("ignoring %s: written by a run with other params or data", path)
+        return None
+    if state.get("finished"):
+        log.info("ignoring %s: its run finished; training from scratch", path)
         return None
     return state
 
@@ -250,7 +228,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
                 live.log_metric("train/lr", optimizer.param_groups[0]["lr"])
                 live.log_metric("train/pairs_per_s", seen * world / max(elapsed, 1e-9))
                 live.next_step()
-                bar.set_postfix(loss=f"{float(losses['loss']):.3f}", pairs_s=f"{seen * world / max(elapsed, 1e-9):.0f}")
+                bar.set_postfix(loss=f"{float(losses['loss'].detach()):.3f}", pairs_s=f"{seen * world / max(elapsed, 1e-9):.0f}")
             if cfg.max_steps and step >= cfg.max_steps:
                 break
         summary = {}
@@ -263,8 +241,10 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
                         live.log_metric(f"val/{key}", summary[key], plot=True)
             log.info("epoch %d: val %s", epoch, summary)
         if rank == 0:
+            finished = epoch == cfg.epochs - 1 or bool(cfg.max_steps and step >= cfg.max_steps)
             save_checkpoint(checkpoint, model=model.state_dict(), optimizer=optimizer.state_dict(),
-                            schedule=schedule.state_dict(), epoch=epoch, step=step, fingerprint=fingerprint)
+                            schedule=schedule.state_dict(), epoch=epoch, step=step, fingerprint=fingerprint,
+                            finished=finished)
         if on_epoch is not None and rank == 0:
             on_epoch(epoch, summary)
         if world > 1:

@@ -1,0 +1,162 @@
+"""`dvc repro` end to end on a tiny config, in a temporary copy of the repository.
+
+One module-scoped run (meshes -> evaluate) is shared by the checks: every stage ran and
+wrote its outputs, a second `dvc repro` does nothing, a forced rerun reproduces the same
+output hashes, and a parameter or code change reruns exactly the stages it affects.
+"""
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import trimesh
+import yaml
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = ["meshes", "render", "split", "pack", "train", "evaluate"]
+TINY = {
+    "meshes": {"objects_per_category": 2, "categories": ["car", "chair", "lamp", "mug"]},
+    "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
+    "split": {"test_categories": ["lamp"], "val_fraction": 0.5},
+    "pack": {"train_pairs_per_object": 4, "eval_pairs_per_object": 3, "min_mask_px": 10},
+    "model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
+              "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2, "correspondence_depth": 1,
+              "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
+    "train": {"epochs": 2, "batch_size": 4, "max_steps": 3, "warmup_steps": 0, "log_every_steps": 1},
+}
+
+
+def _tiny_params(base: dict, overrides: dict) -> dict:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for section, values in overrides.items():
+        out[section].update(values)
+    return out
+
+
+def _env(workdir: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST", "COV_"))}
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env["PYTHONPATH"] = str(workdir)  # the copy's code, not the checkout's
+    env.setdefault("PYOPENGL_PLATFORM", "egl")
+    return env
+
+
+def dvc(workdir: Path, *args: str, check: bool = True) -> str:
+    result = subprocess.run([sys.executable, "-m", "dvc", *args], cwd=workdir, capture_output=True, text=True,
+                            env=_env(workdir), timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(f"dvc {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+    return result.stdout + result.stderr
+
+
+def ran_stages(output: str) -> list[str]:
+    return re.findall(r"Running stage '([\w-]+)'", output)
+
+
+def copy_repository(dest: Path) -> None:
+    tracked = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.split()
+    for name in tracked:
+        src = ROOT / name
+        if src.is_file() and not name.startswith(("dvc.lock",)):
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+    git = ["git", "-c", "user.email=ci@example.invalid", "-c", "user.name=ci"]
+    subprocess.run(git + ["init", "-q"], cwd=dest, check=True)
+    subprocess.run(git + ["add", "-A"], cwd=dest, check=True)
+    subprocess.run(git + ["commit", "-qm", "copy"], cwd=dest, check=True)
+
+
+def lock_hashes(workdir: Path, stages=STAGES) -> dict:
+    lock = yaml.safe_load((workdir / "dvc.lock").read_text())["stages"]
+    return {s: [(o["path"], o.get("md5")) for o in lock[s].get("outs", [])] for s in stages}
+
+
+@pytest.fixture(scope="module")
+def tiny_repo(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("repo")
+    copy_repository(workdir)
+    params = _tiny_params(yaml.safe_load((ROOT / "params.yaml").read_text()), TINY)
+    (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    output = dvc(workdir, "repro")
+    return workdir, output
+
+
+def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
+    workdir, output = tiny_repo
+    assert ran_stages(output) == STAGES
+    report = json.loads((workdir / "metrics" / "eval.json").read_text())
+    assert set(report) == {"test", "val"}
+    for method in ("sacpose", "identity", "sift"):
+        summary = report["test"][method]
+        assert summary["pairs"] > 0 and 0 <= summary["mae_deg"] <= 180
+        assert list(summary["per_category"]) == ["lamp"]  # only the unseen category is tested
+    assert (workdir / "models" / "sacpose.pt").is_file()
+    assert "sacpose" in dvc(workdir, "metrics", "show")
+
+
+def test_second_repro_does_nothing(tiny_repo):
+    workdir, _ = tiny_repo
+    output = dvc(workdir, "repro")
+    assert ran_stages(output) == [] and "up to date" in output
+
+
+def test_forced_rerun_reproduces_the_same_outputs(tiny_repo):
+    workdir, _ = tiny_repo
+    before = lock_hashes(workdir)
+    output = dvc(workdir, "repro", "--force")
+    assert ran_stages(output) == STAGES
+    after = lock_hashes(workdir)
+    for stage in ("meshes", "render", "split", "pack"):
+        assert after[stage] == before[stage], stage
+    # training on CPU is deterministic too (train.deterministic: true); dvclive's metrics
+    # hold wall-clock throughput, so compare the model itself
+    model = dict(after["train"])["models/sacpose.pt"]
+    assert model == dict(before["train"])["models/sacpose.pt"]
+
+
+def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
+    workdir, _ = tiny_repo
+    root = tmp_path / "my_meshes"
+    makers = {"box": lambda i: trimesh.creation.box(extents=[1.0, 0.5 + 0.1 * i, 0.3]),
+              "cone": lambda i: trimesh.creation.cone(radius=0.4, height=1.0 + 0.2 * i),
+              "capsule": lambda i: trimesh.creation.capsule(height=1.0 + 0.3 * i, radius=0.3)}
+    formats = ["obj", "ply", "glb"]
+    for category, make in makers.items():
+        (root / category).mkdir(parents=True)
+        for i, ext in enumerate(formats):
+            mesh = make(i)
+            mesh.visual.vertex_colors = (mesh.vertices - mesh.vertices.min(0)) / mesh.extents * 200 + 30
+            mesh.export(root / category / f"{category}{i}.{ext}")
+    output = dvc(workdir, "exp", "run", "-n", "external", "-S", f"meshes.source={root}",
+                 "-S", "meshes.categories=[]", "-S", "split.test_categories=[cone]")
+    assert ran_stages(output) == STAGES
+    shown = dvc(workdir, "exp", "show", "--json")
+    assert "external" in shown and str(root) in shown
+
+
+def _set(workdir: Path, section: str, key: str, value) -> None:
+    params = yaml.safe_load((workdir / "params.yaml").read_text())
+    params[section][key] = value
+    (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
+    """Last in the module: it changes the workspace."""
+    workdir, _ = tiny_repo
+    _set(workdir, "train", "lr", 0.01)
+    assert ran_stages(dvc(workdir, "repro")) == ["train", "evaluate"]
+    _set(workdir, "split", "seed", 7)
+    assert ran_stages(dvc(workdir, "repro")) == ["split", "pack", "train", "evaluate"]
+    _set(workdir, "evaluate", "angle_bin_deg", 30.0)
+    assert ran_stages(dvc(workdir, "repro")) == ["evaluate"]
+    with (workdir / "render" / "camera.py").open("a") as handle:
+        handle.write("\n# a change to the render library\n")
+    # render reruns; its views come out byte-identical, so DVC stops there
+    assert ran_stages(dvc(workdir, "repro")) == ["render"]
