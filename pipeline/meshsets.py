@@ -9,9 +9,7 @@ crash. Normalisation follows the protocol: bounding-box centre at the origin, lo
 from __future__ import annotations
 
 import csv
-import hashlib
 import logging
-import os
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -25,6 +23,7 @@ import trimesh
 from tqdm import tqdm
 
 from pipeline import procedural
+from pipeline.files import atomic_path, sha256_file, write_atomic
 
 if TYPE_CHECKING:  # render workers import this module: keep torch (via params) out of them
     from pipeline.params import MeshesConfig
@@ -112,14 +111,6 @@ def discover_manifest(manifest: Path) -> list[SourceObject]:
 
 
 # --- loading and validation ----------------------------------------------------------------
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
 
 def load_mesh(path: Path) -> trimesh.Trimesh:
     """Load any trimesh-readable file as one mesh, flattening scenes with their transforms."""
@@ -226,12 +217,6 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     return rows
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def discover(source: str) -> list[SourceObject]:
     path = Path(source)
     if not path.exists():
@@ -277,9 +262,8 @@ def summarise(rows: list[dict]) -> str:
 def write_index(table: pa.Table, path: Path) -> None:
     """Write the index atomically; parquet bytes depend only on the rows."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(table, tmp, compression="zstd", use_dictionary=False, write_statistics=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", use_dictionary=False, write_statistics=False)
 
 
 def read_index(path: Path, only_ok: bool = True) -> list[dict]:

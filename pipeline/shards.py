@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -42,6 +41,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
+from pipeline.files import atomic_path, sha256_file, write_atomic
 from sacpose.preprocess import mask_outline
 
 SHARD_SCHEMA_VERSION = 1
@@ -97,14 +97,6 @@ def schema_fingerprint(schema: pa.Schema) -> str:
     return hashlib.sha256(schema.serialize().to_pybytes()).hexdigest()
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 # --- encoding one view ------------------------------------------------------------------------
 
 def decode_png(data, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
@@ -154,19 +146,15 @@ def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> dict[str, Any
     One batch, no compression, no timestamps: the bytes depend only on the rows.
     """
     table = table.cast(schema).combine_chunks()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with pa.OSFile(str(tmp), "wb") as sink:
+    with atomic_path(path) as tmp, pa.OSFile(str(tmp), "wb") as sink:
         with pa.ipc.new_file(sink, schema, options=pa.ipc.IpcWriteOptions(compression=None)) as writer:
             for batch in table.to_batches(max_chunksize=max(table.num_rows, 1)):
                 writer.write_batch(batch)
-    os.replace(tmp, path)
     return {"file": path.name, "rows": table.num_rows, "bytes": path.stat().st_size, "sha256": sha256_file(path)}
 
 
 def write_manifest(path: Path, manifest: Mapping[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
 
 
 # --- reading and checking ------------------------------------------------------------------

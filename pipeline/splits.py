@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -22,6 +21,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from pipeline.config import to_mapping
+from pipeline.files import write_atomic
 from pipeline.params import SplitConfig
 
 SPLIT_NAMES = ("train", "val", "test")
@@ -153,9 +153,7 @@ def check_split(document: Mapping[str, Any]) -> None:
 def write_split(document: Mapping[str, Any], path: Path) -> None:
     """Write ``split.json`` atomically with sorted keys (byte-identical for the same split)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(document, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(document, indent=1, sort_keys=True) + "\n")
 
 
 def read_split(path: Path) -> dict[str, Any]:

@@ -37,6 +37,7 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from pipeline.files import sha256_file, write_atomic
 from pipeline.procedural import stable_int
 from render import RenderConfig, make_renderer, sample_cameras, sample_lighting
 from render.camera import Camera
@@ -174,16 +175,6 @@ def encode_views(task: ObjectTask, cameras: Sequence[Camera], views, config: Ren
         else:
             columns["depth_png"].append(None)
     return pa.table(columns, schema=VIEW_SCHEMA)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def shard_bytes(table: pa.Table, task: ObjectTask) -> bytes:
@@ -511,14 +502,6 @@ def run_pool(tasks: Sequence[ObjectTask], config: RenderConfig, out_dir: Path, w
 
 
 # --- manifest ------------------------------------------------------------------------------
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
 
 def write_manifest(out_dir: Path, tasks: Sequence[ObjectTask], config: RenderConfig) -> dict[str, Any]:
     """``manifest.json`` and ``rejects.json`` of what ``out_dir`` holds for ``tasks``."""

@@ -1,6 +1,5 @@
 """User mesh sets: folders and manifests with good and deliberately broken files."""
 import csv
-import io
 import logging
 
 import numpy as np
