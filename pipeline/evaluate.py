@@ -31,6 +31,7 @@ from render.camera import intrinsics
 from sacpose.baselines import SiftBaseline
 from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
+from sacpose.checkpoint import load_model
 from sacpose.model import SACPose
 from sacpose.preprocess import fold_inplane, prepare_view
 from sacpose.training import resolve_device, rotation_errors
@@ -50,16 +51,6 @@ class MethodResult:
     fallbacks: int = 0                  # pairs a baseline could not solve (scored as identity)
     seconds: float = 0.0
     extra: dict = field(default_factory=dict)
-
-
-def load_model(path: Path, device: torch.device) -> tuple[SACPose, dict]:
-    """The trained model and its checkpoint metadata, built from the params stored with it."""
-    from pipeline.params import parse_params
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    params = parse_params(checkpoint["params"], f"{path} (stored params)")
-    model = SACPose(params.model, params.loss)
-    model.load_state_dict(checkpoint["model"])
-    return model.to(device).eval(), checkpoint
 
 
 def ground_truth(dataset: PairDataset) -> np.ndarray:

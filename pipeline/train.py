@@ -22,6 +22,7 @@ from pipeline.cli import stage_parser, start_stage, timed
 from pipeline.config import to_mapping
 from pipeline.loader import make_loader
 from pipeline.params import Params, section_digest
+from sacpose.checkpoint import save_model
 from sacpose.model import SACPose
 from sacpose.training import distributed_context, load_checkpoint, seed_everything, train
 
@@ -30,7 +31,6 @@ SHARDS = Path("data/shards")
 MODEL_PATH = Path("models/sacpose.pt")
 CHECKPOINT = Path("models/checkpoints/last.pt")
 LIVE_DIR = Path("dvclive")
-CHECKPOINT_VERSION = 1
 
 
 def code_version() -> str:
@@ -49,6 +49,12 @@ def data_digest(split_dir: Path) -> str:
     """The manifest's own digest of a packed split: it changes whenever the shards do."""
     manifest = json.loads((split_dir / "manifest.json").read_text())
     return manifest.get("digest") or section_digest(manifest)
+
+
+def split_digest() -> str:
+    """The digest split.json records of itself (what the train/val/test objects were)."""
+    path = Path("data/split.json")
+    return json.loads(path.read_text()).get("digest", "") if path.is_file() else ""
 
 
 def fingerprint(params: Params) -> str:
@@ -83,11 +89,7 @@ def run(params: Params) -> SACPose:
         live.log_params({"train": to_mapping(cfg), "model": to_mapping(params.model)})
     model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live)
     if rank == 0:
-        MODEL_PATH.parent.mkdir(parents=True, exist_ok=True)
-        tmp = MODEL_PATH.with_suffix(".tmp")
-        torch.save({"version": CHECKPOINT_VERSION, "model": model.state_dict(), "params": to_mapping(params),
-                    "split_digest": data_digest(SHARDS / "train"), "code_version": code_version()}, tmp)
-        tmp.replace(MODEL_PATH)
+        save_model(MODEL_PATH, model, to_mapping(params), split_digest=split_digest(), code_version=code_version())
         live.end()
         log.info("wrote %s", MODEL_PATH)
     return model

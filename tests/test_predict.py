@@ -1,0 +1,114 @@
+"""`python -m sacpose.predict` on rendered PNG files, and its errors."""
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pipeline.procedural import make_object
+from render import RenderConfig, make_renderer
+from render.camera import Camera, intrinsics, look_at
+from render.lighting import sample_lighting
+from sacpose.checkpoint import FORMAT_VERSION, load_model, save_model
+from sacpose.config import LossConfig, ModelConfig
+from sacpose.model import SACPose
+from sacpose.predict import predict, read_rgba
+
+TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
+                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
+                   decoder_dim=16)
+
+
+def _camera(position, size=96):
+    R = look_at(np.asarray(position, dtype=float))
+    return Camera(K=intrinsics(size, 49.1), R=R, t=-R @ np.asarray(position, dtype=float), image_size=size)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("predict")
+    cameras = [_camera([1.4, -1.1, 0.7]), _camera([1.7, -0.2, 0.9])]
+    with make_renderer(RenderConfig(image_size=96)) as renderer:
+        views = renderer.render(make_object("mug", 0, "mug_0000"), cameras, sample_lighting(np.random.default_rng(0)))
+    for name, view in zip(("query", "ref"), views):
+        rgba = np.dstack([view.rgb, view.mask.astype(np.uint8) * 255])
+        cv2.imwrite(str(root / f"{name}.png"), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+        cv2.imwrite(str(root / f"{name}_rgb.jpg"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / f"{name}_mask.png"), view.mask.astype(np.uint8) * 255)
+    torch.manual_seed(0)
+    save_model(root / "model.pt", SACPose(TINY, LossConfig()),
+               {"model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
+                          "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2,
+                          "correspondence_depth": 1, "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
+                "loss": {}}, code_version="test")
+    return root, cameras[1].R @ cameras[0].R.T
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "sacpose.predict", *map(str, args)], capture_output=True, text=True)
+
+
+def test_cli_json_matches_the_model_in_python(files):
+    root, _ = files
+    result = _cli("--model", root / "model.pt", "--query", root / "query.png", "--ref", root / "ref.png",
+                  "--json", "--out", root / "overlay.png")
+    assert result.returncode == 0, result.stderr
+    printed = json.loads(result.stdout)
+    model, meta = load_model(root / "model.pt")
+    expected = predict(model, read_rgba(root / "query.png"), read_rgba(root / "ref.png"))
+    assert np.allclose(printed["dR"], expected.dR, atol=1e-6)
+    assert np.isclose(printed["confidence"], expected.confidence)
+    R = np.asarray(printed["dR"])
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.isclose(np.linalg.det(R), 1.0, atol=1e-5)
+    w, x, y, z = printed["quaternion_wxyz"]
+    assert np.isclose(np.degrees(2 * np.arccos(min(1.0, abs(w)))), printed["angle_deg"], atol=1e-3)
+    assert cv2.imread(str(root / "overlay.png")).shape == (224, 448, 3)
+    assert meta["code_version"] == "test"
+
+
+def test_mask_file_gives_the_same_input_as_alpha(files):
+    root, _ = files
+    from_alpha = read_rgba(root / "query.png")
+    from_file = read_rgba(root / "query_rgb.jpg", root / "query_mask.png")
+    assert np.array_equal(from_alpha[..., 3], from_file[..., 3])
+
+
+def test_batch_mode_writes_a_csv(files, tmp_path):
+    root, _ = files
+    pairs = root / "pairs.csv"
+    pairs.write_text("query,ref\nquery.png,ref.png\nref.png,query.png\n")
+    out = tmp_path / "results.csv"
+    result = _cli("--model", root / "model.pt", "--pairs", pairs, "--out", out)
+    assert result.returncode == 0, result.stderr
+    lines = out.read_text().splitlines()
+    assert len(lines) == 3 and lines[0].startswith("query,ref,dR00")
+
+
+@pytest.mark.parametrize("make_args, message", [
+    (lambda r, t: ["--query", r / "missing.png", "--ref", r / "ref.png"], "missing.png: file not found"),
+    (lambda r, t: ["--query", t / "garbage.png", "--ref", r / "ref.png"], "garbage.png: not a decodable image"),
+    (lambda r, t: ["--query", r / "query_rgb.jpg", "--query-mask", t / "small.png", "--ref", r / "ref.png"],
+     "small.png: mask is 10x10, image"),
+    (lambda r, t: ["--query", r / "query_rgb.jpg", "--query-mask", t / "empty.png", "--ref", r / "ref.png"],
+     "empty.png: the mask has no foreground pixel"),
+])
+def test_bad_inputs_name_the_file_and_the_problem(files, tmp_path, make_args, message):
+    root, _ = files
+    (tmp_path / "garbage.png").write_bytes(b"\x89PNG not really")
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((10, 10), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((96, 96), np.uint8))
+    result = _cli("--model", root / "model.pt", *make_args(root, tmp_path))
+    assert result.returncode == 2 and message in result.stderr
+
+
+def test_model_file_of_another_version_is_refused(files, tmp_path):
+    root, _ = files
+    state = torch.load(root / "model.pt", weights_only=False)
+    state["version"] = FORMAT_VERSION + 1
+    torch.save(state, tmp_path / "future.pt")
+    result = _cli("--model", tmp_path / "future.pt", "--query", root / "query.png", "--ref", root / "ref.png")
+    assert result.returncode == 2
+    assert f"format version {FORMAT_VERSION + 1}, this code reads version {FORMAT_VERSION}" in result.stderr
