@@ -73,3 +73,10 @@ def test_section_digest_is_stable_and_sensitive():
     assert section_digest(a.meshes) == section_digest(Params().meshes)
     assert section_digest(a.meshes) != section_digest(b.meshes)
     assert section_digest(a.render) == section_digest(b.render)
+
+
+def test_paper_profile_is_valid_and_has_the_papers_settings(repo_root):
+    paper = load_params(repo_root / "profiles" / "paper.yaml")
+    assert (paper.model.image_size, paper.model.embed_dim, paper.model.depth, paper.model.num_heads) == (224, 768, 12, 12)
+    assert (paper.train.optimizer, paper.train.lr, paper.train.batch_size, paper.train.epochs) == ("adam", 2e-4, 80, 400)
+    assert paper.render.image_size == 512 and paper.render.blender.samples == 128

@@ -141,6 +141,50 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
     assert "external" in shown and str(root) in shown
 
 
+def _train(workdir: Path, kill_after_epoch: int | None = None) -> subprocess.CompletedProcess | None:
+    """Run the train stage; with ``kill_after_epoch``, SIGKILL it once that epoch's checkpoint exists."""
+    import signal
+    import time
+
+    import torch
+    command = [sys.executable, "-m", "pipeline.train"]
+    if kill_after_epoch is None:
+        return subprocess.run(command, cwd=workdir, env=_env(workdir), capture_output=True, text=True, timeout=600)
+    process = subprocess.Popen(command, cwd=workdir, env=_env(workdir), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    checkpoint = workdir / "models" / "checkpoints" / "last.pt"
+    deadline = time.time() + 300
+    while time.time() < deadline and process.poll() is None:
+        if checkpoint.is_file() and torch.load(checkpoint, weights_only=False)["epoch"] >= kill_after_epoch:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, "training finished before it could be interrupted"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    return None
+
+
+def test_kill_9_mid_training_resumes_to_the_same_model(tiny_repo):
+    import torch
+    workdir, _ = tiny_repo
+    params_text = (workdir / "params.yaml").read_text()
+    _set(workdir, "train", "epochs", 40)
+    _set(workdir, "train", "max_steps", 0)
+    try:
+        shutil.rmtree(workdir / "models" / "checkpoints", ignore_errors=True)
+        assert _train(workdir).returncode == 0
+        reference = torch.load(workdir / "models" / "sacpose.pt", weights_only=False)["model"]
+        shutil.rmtree(workdir / "models" / "checkpoints")
+        _train(workdir, kill_after_epoch=5)
+        resumed = _train(workdir)
+        assert resumed.returncode == 0 and "resuming from models/checkpoints/last.pt after epoch" in resumed.stderr
+        final = torch.load(workdir / "models" / "sacpose.pt", weights_only=False)["model"]
+        assert all(torch.equal(reference[k], final[k]) for k in reference)
+    finally:
+        (workdir / "params.yaml").write_text(params_text)
+        dvc(workdir, "repro")  # back to the tracked state for the tests after this one
+
+
 def _set(workdir: Path, section: str, key: str, value) -> None:
     params = yaml.safe_load((workdir / "params.yaml").read_text())
     params[section][key] = value
