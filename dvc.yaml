@@ -100,6 +100,19 @@ stages:
     metrics:
       - metrics/eval.json:
           cache: false
+  report:
+    cmd: python -m pipeline.report
+    deps:
+      - metrics/eval.json
+      - metrics/predictions.parquet
+      - data/shards/test
+      - pipeline/report.py
+      - pipeline/loader.py
+    params:
+      - evaluate.seed
+    outs:
+      - reports:
+          cache: false
 
 plots:
   - "Unseen categories: accuracy vs threshold":

@@ -19,7 +19,7 @@ import yaml
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ["meshes", "render", "split", "pack", "train", "evaluate"]
+STAGES = ["meshes", "render", "split", "pack", "train", "evaluate", "report"]
 TINY = {
     "meshes": {"objects_per_category": 2, "categories": ["car", "chair", "lamp", "mug"]},
     "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
@@ -99,6 +99,41 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
         assert list(summary["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
     assert "sacpose" in dvc(workdir, "metrics", "show")
+
+
+def test_report_page_shows_existing_images_and_the_metrics(tiny_repo):
+    from html.parser import HTMLParser
+    workdir, _ = tiny_repo
+    page = (workdir / "reports" / "index.html").read_text()
+
+    class Collect(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.images, self.cells, self.in_cell = [], [], False
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "img":
+                self.images.append(dict(attrs)["src"])
+            self.in_cell = tag == "td"
+
+        def handle_endtag(self, tag):
+            self.in_cell = False
+
+        def handle_data(self, data):
+            if self.in_cell:
+                self.cells.append(data)
+
+    parsed = Collect()
+    parsed.feed(page)
+    assert "qualitative_lamp.png" in parsed.images and "test_pairs.png" in parsed.images
+    for name in parsed.images:
+        assert (workdir / "reports" / name).is_file(), name
+    report = json.loads((workdir / "metrics" / "eval.json").read_text())
+    rows = [parsed.cells[i:i + 7] for i in range(0, len(parsed.cells), 7)]
+    expected = [[split, method, str(s["pairs"]), f"{s['mae_deg']:.1f}", f"{s['median_deg']:.1f}",
+                 f"{s['acc15']:.3f}", f"{s['acc30']:.3f}"] for split, methods in report.items()
+                for method, s in methods.items()]
+    assert rows == expected
 
 
 def test_second_repro_does_nothing(tiny_repo):
@@ -195,11 +230,11 @@ def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
     """Last in the module: it changes the workspace."""
     workdir, _ = tiny_repo
     _set(workdir, "train", "lr", 0.01)
-    assert ran_stages(dvc(workdir, "repro")) == ["train", "evaluate"]
+    assert ran_stages(dvc(workdir, "repro")) == ["train", "evaluate", "report"]
     _set(workdir, "split", "seed", 7)
-    assert ran_stages(dvc(workdir, "repro")) == ["split", "pack", "train", "evaluate"]
+    assert ran_stages(dvc(workdir, "repro")) == ["split", "pack", "train", "evaluate", "report"]
     _set(workdir, "evaluate", "angle_bin_deg", 30.0)
-    assert ran_stages(dvc(workdir, "repro")) == ["evaluate"]
+    assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
     with (workdir / "render" / "camera.py").open("a") as handle:
         handle.write("\n# a change to the render library\n")
     # render reruns; its views come out byte-identical, so DVC stops there

@@ -1,0 +1,146 @@
+"""Stage ``report``: pictures a person would rather look at, and one static page.
+
+    python -m pipeline.report [--params params.yaml]
+
+Writes ``reports/``: ``test_pairs.png`` (test pairs as the model sees them: query,
+reference, masks), ``qualitative_<category>.png`` (the paper's figure: the query with the
+pose drawn as axis arrows, ground truth in blue, prediction in green, R_query = dR^T R_ref,
+for the best, median and worst pair of each unseen category), ``curves_test.png``
+(accuracy vs threshold, error vs angle) and ``index.html`` (the metrics table and these
+images; open it with any browser, no server).
+"""
+from __future__ import annotations
+
+import html
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from pipeline.cli import stage_parser, start_stage
+from pipeline.loader import PairDataset, preview
+from pipeline.params import Params
+from sacpose.preprocess import fold_inplane
+
+log = logging.getLogger("pipeline.report")
+SHARDS = Path("data/shards")
+METRICS = Path("metrics")
+REPORTS = Path("reports")
+TILE = 192
+GT_COLOUR, PRED_COLOUR = (40, 90, 255), (30, 200, 60)  # RGB: blue, green
+
+
+def draw_axes(image: np.ndarray, R: np.ndarray, colour, thickness: int = 2) -> None:
+    """Arrows of the world axes as the camera R (world-to-camera, OpenCV) sees them, from the centre."""
+    size = image.shape[0]
+    centre = np.array([size / 2, size / 2])
+    for i, name in enumerate("xyz"):
+        direction = R[:, i]  # world axis i in camera coordinates: x right, y down
+        tip = centre + direction[:2] * size * 0.32
+        cv2.arrowedLine(image, tuple(int(v) for v in centre), tuple(int(v) for v in tip), colour, thickness,
+                        tipLength=0.12, line_type=cv2.LINE_AA)
+        cv2.putText(image, name, tuple(int(v) for v in tip + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1,
+                    cv2.LINE_AA)
+
+
+def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: str) -> np.ndarray:
+    """The query as the model sees it, with R_query (blue) and dR_pred^T R_ref (green)."""
+    sample = dataset[index]
+    p_query, p_ref = dataset.perturbations(index)
+    R_query = fold_inplane(dataset.view_R[dataset.pairs["query"][index]], p_query.theta_deg)
+    R_ref = fold_inplane(dataset.view_R[dataset.pairs["ref"][index]], p_ref.theta_deg)
+    tiles = []
+    for key in ("query", "ref"):
+        tiles.append(np.ascontiguousarray((sample[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)))
+    draw_axes(tiles[0], R_query, GT_COLOUR, 3)
+    draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2)
+    draw_axes(tiles[1], R_ref, GT_COLOUR, 2)
+    row = np.concatenate([tiles[0], np.full((TILE, 4, 3), 255, np.uint8), tiles[1]], axis=1)
+    bar = np.full((20, row.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, caption, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([bar, row], axis=0)
+
+
+def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Path]:
+    """Best, median and worst test pair of each category for ``method``; returns the PNG paths."""
+    rows = [r for r in predictions if r["split"] == "test" and r["method"] == method]
+    index_of = {int(pid): i for i, pid in enumerate(dataset.pairs["pair_id"])}
+    written = {}
+    for category in sorted({r["category"] for r in rows}):
+        chosen = sorted((r for r in rows if r["category"] == category), key=lambda r: r["error_deg"])
+        picks = [("best", chosen[0]), ("median", chosen[len(chosen) // 2]), ("worst", chosen[-1])]
+        tiles = [pose_tile(dataset, index_of[int(r["pair_id"])], np.asarray(r["dR_pred"]).reshape(3, 3),
+                           f"{label}: {r['object_id']} error {r['error_deg']:.1f} deg (gt {r['gt_angle_deg']:.0f})")
+                 for label, r in picks]
+        path = REPORTS / f"qualitative_{category}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=0), cv2.COLOR_RGB2BGR))
+        written[category] = path
+    return written
+
+
+def metrics_table(report: dict) -> str:
+    """HTML table: split, method, pairs, mAE, median, Acc@15, Acc@30 (values from eval.json)."""
+    head = "<tr><th>split</th><th>method</th><th>pairs</th><th>mAE (deg)</th><th>median (deg)</th>" \
+           "<th>Acc@15</th><th>Acc@30</th></tr>"
+    cells = []
+    for split, methods in report.items():
+        for method, s in methods.items():
+            values = [s["pairs"], f"{s['mae_deg']:.1f}", f"{s['median_deg']:.1f}", f"{s['acc15']:.3f}",
+                      f"{s['acc30']:.3f}"]
+            cells.append(f"<tr><td>{html.escape(split)}</td><td>{html.escape(method)}</td>"
+                         + "".join(f"<td>{v}</td>" for v in values) + "</tr>")
+    return f"<table id=\"metrics\">{head}{''.join(cells)}</table>"
+
+
+def write_page(report: dict, images: dict[str, Path]) -> Path:
+    figures = "".join(f"<figure><img src=\"{html.escape(p.name)}\" alt=\"{html.escape(t)}\">"
+                      f"<figcaption>{html.escape(t)}</figcaption></figure>" for t, p in images.items())
+    page = f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>SAC-Pose report</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}
+figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px}}</style></head>
+<body><h1>SAC-Pose: relative rotation on unseen categories</h1>
+<p>test = unseen categories, val = seen categories. Pose arrows: ground truth blue, prediction green.</p>
+{metrics_table(report)}
+{figures}
+</body></html>
+"""
+    path = REPORTS / "index.html"
+    path.write_text(page)
+    return path
+
+
+def run(params: Params) -> Path:
+    REPORTS.mkdir(parents=True, exist_ok=True)
+    report = json.loads((METRICS / "eval.json").read_text())
+    predictions = pq.read_table(METRICS / "predictions.parquet").to_pylist()
+    dataset = PairDataset(SHARDS / "test", TILE, augment=False)
+    rng = np.random.default_rng(params.evaluate.seed)
+    chosen = np.sort(rng.choice(len(dataset), size=min(8, len(dataset)), replace=False))
+    images = {"test pairs as the model sees them (query, reference, masks)": REPORTS / "test_pairs.png"}
+    cv2.imwrite(str(images[next(iter(images))]), cv2.cvtColor(preview(dataset, chosen), cv2.COLOR_RGB2BGR))
+    curves = METRICS / "plots" / "curves_test.png"
+    if curves.is_file():
+        images["accuracy vs threshold and error vs angle, unseen categories"] = REPORTS / "curves_test.png"
+        shutil.copyfile(curves, REPORTS / "curves_test.png")
+    method = "sacpose" if "sacpose" in report.get("test", {}) else next(iter(report.get("test", {"identity": 0})))
+    for category, path in qualitative(dataset, predictions, method).items():
+        images[f"{category}: best, median and worst pair ({method})"] = path
+    page = write_page(report, images)
+    log.info("wrote %s with %d images", page, len(images))
+    return page
+
+
+def main(argv=None) -> int:
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    run(params)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
