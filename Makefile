@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml constraints.txt
 
 repro: setup
 	$(VENV)/bin/dvc repro
-	$(VENV)/bin/dvc metrics show
+	$(PY) scripts/scoreboard.py
 
 test: setup
 	$(PY) -m pytest -q
