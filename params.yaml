@@ -87,13 +87,13 @@ loss:
 
 train:
   seed: 0
-  epochs: 10
+  epochs: 12
   batch_size: 16  # pairs per step per process
   optimizer: adamw
-  lr: 0.0003
+  lr: 0.001
   weight_decay: 0.05
   schedule: cosine
-  warmup_steps: 50
+  warmup_steps: 100
   step_epochs: 200
   step_gamma: 0.1
   grad_clip: 1.0  # max gradient norm; 0 = off
