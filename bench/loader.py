@@ -145,7 +145,8 @@ def measure(dataset: PairDataset, workers: int, batch_size: int, pairs: int, epo
     (decode to collate into shared memory).
     """
     sampler = PairSampler(len(dataset), shuffle=True, seed=0)
-    loader = DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers)
+    loader = DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
+                        multiprocessing_context="spawn" if workers else None)  # as make_loader does
     done = 0
     sampler.set_epoch(epoch)
     iterator = iter(loader)

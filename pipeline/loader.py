@@ -246,8 +246,11 @@ def make_loader(split_dir: str | Path, image_size: int, batch_size: int, workers
     dataset = PairDataset(split_dir, image_size, augment=augment, seed=seed, verify=verify, **dataset_options)
     sampler = PairSampler(len(dataset), shuffle=dataset.augment if shuffle is None else shuffle, seed=seed,
                           rank=rank, world_size=world_size)
+    # spawn, not fork: a process that has run OpenCV's or Mesa's thread pools (the renderer,
+    # SIFT, cv2.warpAffine) can deadlock a forked child on a lock held by one of those threads.
     return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
-                      persistent_workers=workers > 0, prefetch_factor=4 if workers > 0 else None)
+                      persistent_workers=workers > 0, prefetch_factor=4 if workers > 0 else None,
+                      multiprocessing_context="spawn" if workers > 0 else None)
 
 
 # --- a look at what the model sees ---------------------------------------------------------

@@ -36,7 +36,7 @@ def rendered_pair():
     size = 256
     cameras = [_camera([1.2, -1.3, 0.8], size), _camera([1.5, -0.9, 0.9], size)]
     lighting = sample_lighting(np.random.default_rng(1))
-    with make_renderer(RenderConfig(image_size=size)) as renderer:
+    with make_renderer(RenderConfig(image_size=size, antialias=True)) as renderer:  # smooth edges help SIFT
         views = renderer.render(_textured_box(), cameras, lighting)
     return cameras, views
 

@@ -133,7 +133,8 @@ def test_dataloader_with_two_workers_matches_single_process(packed):
     parent_pid = os.getpid()
     single = make_loader(packed["shards"] / "train", S, batch_size=5, workers=0, seed=2)
     sampler = PairSampler(len(dataset), seed=2)
-    multi = DataLoader(dataset, batch_size=5, sampler=sampler, num_workers=2, persistent_workers=True)
+    multi = DataLoader(dataset, batch_size=5, sampler=sampler, num_workers=2, persistent_workers=True,
+                       multiprocessing_context="spawn")  # as make_loader does
     for epoch in (0, 1):
         single.sampler.set_epoch(epoch)
         sampler.set_epoch(epoch)
