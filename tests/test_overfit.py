@@ -60,11 +60,9 @@ def fixed_pairs() -> dict[str, torch.Tensor]:
     rng = np.random.default_rng([0, 5])
     cfg = render.RenderConfig(image_size=RENDER_SIZE)
     cameras = render.sample_cameras(rng, 16, RENDER_SIZE, cfg.hfov_deg, cfg.radius_range)
-    try:
-        with render.make_renderer(cfg) as renderer:
-            views = renderer.render(asymmetric_object(), cameras, render.sample_lighting(rng))
-    except render.RendererUnavailable as err:
-        pytest.skip(f"no offscreen renderer: {err}")
+    # No skip without a renderer: `make test` installs EGL, so its absence is a failure.
+    with render.make_renderer(cfg) as renderer:
+        views = renderer.render(asymmetric_object(), cameras, render.sample_lighting(rng))
     R = [np.asarray(c.R, dtype=np.float64) for c in cameras]
     candidates = [(i, j) for i in range(16) for j in range(16) if i != j
                   and np.degrees(np.arccos(np.clip((np.trace(R[j] @ R[i].T) - 1) / 2, -1, 1))) < 90]
