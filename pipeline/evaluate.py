@@ -98,7 +98,9 @@ def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.dev
                          rank=0, world_size=1)
     start = time.perf_counter()
     result = rotation_errors(model, loader, device)
-    order = np.argsort(result["pair_id"], kind="stable")  # the loader does not shuffle eval splits; be sure
+    # Align to the dataset's pair order by id, whatever order the loader yielded.
+    position = {int(pid): i for i, pid in enumerate(loader.dataset.pairs["pair_id"])}
+    order = np.argsort([position[int(pid)] for pid in result["pair_id"]], kind="stable")
     return MethodResult(result["dR_pred"][order], confidence=result["confidence"][order],
                         seconds=time.perf_counter() - start)
 
