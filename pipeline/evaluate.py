@@ -124,11 +124,12 @@ def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device
     categories = dataset.pairs["category"]
     report, curves, rows = {}, {}, []
     for method, result in methods.items():
+        log.info("%s %s: %d pairs in %.1f s", name, method, len(dR_gt), result.seconds)  # timing: log, not metrics
         errors = score(dR_gt, result.dR)
         report[method] = {**summarise_errors(errors, thresholds),
                           "per_category": per_group(errors, categories, thresholds),
                           "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
-                          "fallback_pairs": result.fallbacks, "seconds": round(result.seconds, 3)}
+                          "fallback_pairs": result.fallbacks}
         curves[method] = (accuracy_curve(errors), per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg))
         for i in range(len(dataset)):
             rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
