@@ -52,6 +52,8 @@ pack:
 model:
   image_size: 64  # square input size in pixels (multiple of patch_size)
   patch_size: 16  # ViT patch size (power of two: the decoder upsamples by it)
+  canonical_inplane: true  # turn each input so its intensity centroid is below its mask centroid (ORB's orientation); folded into dR
+  patch_embed: conv  # stride-2 conv stem (trains from scratch far better) | linear (ViT, CroCo weights)
   embed_dim: 128  # token width C, shared by all modules
   depth: 4  # backbone transformer blocks
   num_heads: 4  # backbone attention heads
@@ -73,6 +75,7 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
+  keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
 loss:
@@ -110,7 +113,7 @@ evaluate:
   seed: 0  # RANSAC seed of the SIFT baseline
   thresholds_deg: [15.0, 30.0]
   angle_bin_deg: 15.0
-  baselines: [identity, sift]
+  baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
 
 gate:  # regression gate of scheduled retraining: python -m pipeline.gate

@@ -5,7 +5,7 @@
 Packs the training split of ``--views`` (the render output; synthetic 256 px views when
 there is none) with the default split/pack params into a scratch folder, then measures
 pairs/s through the full training loader (decode, crop, in-plane turn and background at
-p = 0.5, float conversion, collate into batches) for three sources of the same pairs:
+p = 0.5, uint8 tensors as the model takes them, collate into batches) for three sources of the same pairs:
 
 - ``shards``: the packed Arrow shards, memory-mapped (``pipeline.loader.PairDataset``);
 - ``png_folder_render``: the baseline: a folder holding the render's own PNG files, one
@@ -87,7 +87,7 @@ class RenderFolderPairs(Timed, PairDataset):
         rgba = cv2.merge([r, g, b, mask])
         background = aug.make_background(perturbation.bg_kind, perturbation.bg_seed, self.image_size,
                                          self._process_state()["backgrounds"])
-        image, image_mask, _ = prepare_view(rgba, self.image_size, None, perturbation.theta_deg, background,
+        image, image_mask, _ = prepare_view(rgba, self.image_size, None, perturbation.theta_deg, background, uint8=True,
                                             principal_point=tuple(self.view_principal[view]))
         return image, image_mask, fold_inplane(self.view_R[view], perturbation.theta_deg)
 
@@ -202,10 +202,10 @@ def breakdown(dataset: PairDataset, samples: int, batch_size: int, render_datase
             t = tick("warp (turn + crop + resize)", t)
             background = aug.make_background(p.bg_kind, p.bg_seed, S)
             t = tick("background synthesis", t)
-            image, alpha = composite(warped, background)
+            image, alpha = composite(warped, background, uint8=True)
             torch.from_numpy(image)
-            t = tick("paste background + float", t)
-            to_tensor(alpha)
+            t = tick("paste background", t)
+            to_tensor(alpha, uint8=True)
             fold_inplane(dataset.view_R[view], p.theta_deg)
             t = tick("mask tensor + fold R", t)
     batch = [dataset[(0, i)] for i in range(batch_size)]
@@ -351,7 +351,7 @@ def main(argv=None) -> int:
         parts = breakdown(datasets["shards"], args.breakdown_samples, args.batch, datasets["png_folder_render"])
         manifest = json.loads((split_dir / "manifest.json").read_text())
         report = {
-            "what": "pairs/s through the full training loader (decode, crop, turn/background at p=0.5, float, "
+            "what": "pairs/s through the full training loader (decode, crop, turn/background at p=0.5, uint8, "
                     "collate), median of interleaved rounds; baselines read the same pairs with the same code. "
                     "pairs_per_s_if_cores_were_free = cores used / measured CPU time per pair (main + workers): "
                     "the rate without the neighbours' load, an estimate",

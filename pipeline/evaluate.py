@@ -33,7 +33,7 @@ from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
 from sacpose.checkpoint import load_model
 from sacpose.model import SACPose
-from sacpose.preprocess import fold_inplane, prepare_view
+from sacpose.preprocess import fold_inplane, prepare_view, unfold_turns
 from sacpose.training import resolve_device, rotation_errors
 
 log = logging.getLogger("pipeline.evaluate")
@@ -95,14 +95,23 @@ def run_sift(dataset: PairDataset, hfov_deg: float, seed: int) -> MethodResult:
 
 def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device) -> MethodResult:
     loader = make_loader(split_dir, model.cfg.image_size, params.train.batch_size, workers=0, seed=params.pack.seed,
-                         rank=0, world_size=1)
+                         rank=0, world_size=1, canonical=model.cfg.canonical_inplane)
     start = time.perf_counter()
     result = rotation_errors(model, loader, device)
     # Align to the dataset's pair order by id, whatever order the loader yielded.
     position = {int(pid): i for i, pid in enumerate(loader.dataset.pairs["pair_id"])}
     order = np.argsort([position[int(pid)] for pid in result["pair_id"]], kind="stable")
-    return MethodResult(result["dR_pred"][order], confidence=result["confidence"][order],
-                        seconds=time.perf_counter() - start)
+    dR = result["dR_pred"][order]
+    if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the stored ones
+        dR = np.stack([unfold_turns(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
+    return MethodResult(dR, confidence=result["confidence"][order], seconds=time.perf_counter() - start)
+
+
+def run_canonical(dataset: PairDataset) -> MethodResult:
+    """Identity between the canonically turned images: what the in-plane canonical pose alone recovers."""
+    start = time.perf_counter()
+    dR = np.stack([unfold_turns(np.eye(3), *dataset.canonical_turns(i)) for i in range(len(dataset))])
+    return MethodResult(dR, seconds=time.perf_counter() - start)
 
 
 def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
@@ -118,6 +127,8 @@ def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device
         methods[method] = run_model(model, SHARDS / name, params, device)
     if "identity" in params.evaluate.baselines:
         methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
+    if "canonical" in params.evaluate.baselines:
+        methods["canonical"] = run_canonical(dataset)
     if "sift" in params.evaluate.baselines:
         methods["sift"] = run_sift(dataset, params.render.hfov_deg, params.evaluate.seed)
     thresholds = params.evaluate.thresholds_deg

@@ -2,10 +2,18 @@
 
 One sample is one query/reference pair, returned as the model's batch contract::
 
-    query, ref            (3, S, S) float32 in [0, 1]   S = model.image_size
-    query_mask, ref_mask  (1, S, S) float32 in {0, 1}
+    query, ref            (3, S, S) uint8 in 0..255   S = model.image_size
+    query_mask, ref_mask  (1, S, S) uint8 in {0, 1}
+
+uint8, not float: a quarter of the bytes through worker queues, collate and the copy to the
+device; the model converts on its device (``sacpose.preprocess.image_to_float``).
     dR                    (3, 3) float32, R_ref' @ R_query'^T after the in-plane turns
+    query_canonical_deg, ref_canonical_deg (float): turn applied beyond the perturbation (0 unless canonical)
     pair_id (int), object_id (str), category (str)
+
+``canonical=True`` (``model.canonical_inplane``) turns each image on to its canonical
+in-plane pose (``sacpose.preprocess.canonical_turn_deg``) and folds that turn into dR too;
+``sacpose.preprocess.unfold_turns`` maps a prediction back to the unturned images.
 
 Each image: decode the stored RGBA crop, turn it in-plane about the principal point, crop
 the square box around the (turned) mask, resize to S keeping the aspect and pad, paste the
@@ -38,20 +46,21 @@ from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 from pipeline import augment as aug
 from pipeline.shards import (binary_column, decode_png, decode_view, open_table, read_manifest,
                              verify_split)
-from sacpose.preprocess import fold_inplane, prepare_view
+from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view
 
 
 class PairDataset(Dataset):
     """Pairs of one packed split (``data/shards/<split>``) as model inputs of side ``image_size``."""
 
     def __init__(self, split_dir: str | Path, image_size: int, augment: bool | None = None, seed: int = 0,
-                 inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True):
+                 inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False):
         self.split_dir = Path(split_dir)
         manifest = verify_split(self.split_dir) if verify else read_manifest(self.split_dir)
         self.split = manifest["split"]
         self.image_size = int(image_size)
         self.augment = self.split == "train" if augment is None else bool(augment)
         self.seed, self.inplane_p, self.background_p = seed, inplane_p, background_p
+        self.canonical = bool(canonical)
         self.epoch = 0
         self.shards = [shard["views"] for shard in manifest["shards"]]
         self.backgrounds = manifest.get("backgrounds")
@@ -114,15 +123,34 @@ class PairDataset(Dataset):
         return tuple(aug.Perturbation(float(p[f"{side}_theta_deg"][index]), int(p[f"{side}_bg"][index]),
                                       int(p[f"{side}_bg_seed"][index])) for side in ("query", "ref"))
 
-    def _image(self, view: int, perturbation: aug.Perturbation) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    def canonical_turn(self, view: int) -> float:
+        """The turn (deg, counter-clockwise) that puts the stored view in its canonical in-plane pose."""
+        return canonical_turn_deg(decode_view(self.view_png(view)))
+
+    def canonical_turns(self, index: int, epoch: int | None = None) -> tuple[float, float]:
+        """(query, reference) turn beyond the pair's perturbation that ``canonical=True`` applies.
+
+        The canonical turn of the perturbed image: canonical pose of the stored view minus the
+        perturbation's turn (moments turn with the image, so this needs no resampling).
+        """
+        perturbations = self.perturbations(index, epoch)
+        views = (int(self.pairs["query"][index]), int(self.pairs["ref"][index]))
+        return tuple(_wrap_deg(self.canonical_turn(v) - p.theta_deg) for v, p in zip(views, perturbations))
+
+    def _image(self, view: int, perturbation: aug.Perturbation
+               ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:
         rgba = decode_view(self.view_png(view))
+        turn, extra = perturbation.theta_deg, 0.0
+        if self.canonical:  # the perturbed image, then its canonical turn: in all, the stored view's
+            turn = canonical_turn_deg(rgba)
+            extra = _wrap_deg(turn - perturbation.theta_deg)
         background = aug.make_background(perturbation.bg_kind, perturbation.bg_seed, self.image_size,
                                          self._process_state()["backgrounds"])
         outline = self.view_outline[self.view_outline_start[view]:self.view_outline_start[view + 1]]
-        image, mask, _ = prepare_view(rgba, self.image_size, int(self.view_size[view]), perturbation.theta_deg,
+        image, mask, _ = prepare_view(rgba, self.image_size, int(self.view_size[view]), turn,
                                       background, (self.view_x0[view], self.view_y0[view]),
-                                      tuple(self.view_principal[view]), outline)
-        return image, mask, fold_inplane(self.view_R[view], perturbation.theta_deg)
+                                      tuple(self.view_principal[view]), outline, uint8=True)
+        return image, mask, fold_inplane(self.view_R[view], turn), extra
 
     def __getitem__(self, key) -> dict:
         epoch, index = key if isinstance(key, tuple) else (None, key)
@@ -130,12 +158,17 @@ class PairDataset(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(f"pair index {index} out of range for {len(self)} pairs of {self.split_dir}")
         p_query, p_ref = self.perturbations(index, epoch)
-        query, query_mask, R_query = self._image(int(self.pairs["query"][index]), p_query)
-        ref, ref_mask, R_ref = self._image(int(self.pairs["ref"][index]), p_ref)
+        query, query_mask, R_query, query_turn = self._image(int(self.pairs["query"][index]), p_query)
+        ref, ref_mask, R_ref, ref_turn = self._image(int(self.pairs["ref"][index]), p_ref)
         return {"query": query, "ref": ref, "query_mask": query_mask, "ref_mask": ref_mask,
                 "dR": torch.from_numpy((R_ref @ R_query.T).astype(np.float32)),
+                "query_canonical_deg": query_turn, "ref_canonical_deg": ref_turn,
                 "pair_id": int(self.pairs["pair_id"][index]),
                 "object_id": self.pairs["object_id"][index], "category": self.pairs["category"][index]}
+
+
+def _wrap_deg(angle: float) -> float:
+    return float((angle + 180.0) % 360.0 - 180.0)
 
 
 PAIR_COLUMNS = ("pair_id", "object_id", "category", "query", "ref", "query_view", "ref_view", "angle_deg",
@@ -260,8 +293,8 @@ def preview(dataset: PairDataset, indices: Sequence[int], epoch: int = 0) -> np.
     rows = []
     for index in indices:
         sample = dataset[(epoch, int(index))]
-        tiles = [(sample[k].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for k in ("query", "ref")]
-        tiles += [np.repeat((sample[k][0].numpy() * 255).astype(np.uint8)[..., None], 3, axis=2)
+        tiles = [np.ascontiguousarray(sample[k].permute(1, 2, 0).numpy()) for k in ("query", "ref")]
+        tiles += [np.repeat(sample[k][0].numpy()[..., None] * np.uint8(255), 3, axis=2)
                   for k in ("query_mask", "ref_mask")]
         row = np.concatenate([np.pad(t, ((0, 0), (0, 4), (0, 0)), constant_values=255) for t in tiles], axis=1)
         angle = np.rad2deg(np.arccos(np.clip((float(sample["dR"].trace()) - 1) / 2, -1, 1)))

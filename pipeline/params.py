@@ -72,7 +72,7 @@ class EvaluateConfig:
     seed: int = field(default=0, metadata={"min": 0, "help": "RANSAC seed of the SIFT baseline"})
     thresholds_deg: tuple[float, ...] = field(default=(15.0, 30.0), metadata={"min": 0.0, "max": 180.0})
     angle_bin_deg: float = field(default=15.0, metadata={"min": 1.0, "max": 180.0})
-    baselines: tuple[Literal["identity", "sift"], ...] = ("identity", "sift")
+    baselines: tuple[Literal["identity", "canonical", "sift"], ...] = ("identity", "canonical", "sift")
     # Further trained models scored on the same pairs (e.g. the `global` regression ablation),
     # each named by its file stem; missing files are skipped with a log line.
     compare_models: tuple[str, ...] = ()

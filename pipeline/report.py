@@ -56,7 +56,7 @@ def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: st
     R_ref = fold_inplane(dataset.view_R[dataset.pairs["ref"][index]], p_ref.theta_deg)
     tiles = []
     for key in ("query", "ref"):
-        tiles.append(np.ascontiguousarray((sample[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)))
+        tiles.append(np.ascontiguousarray(sample[key].permute(1, 2, 0).numpy()))  # uint8 from the loader
     draw_axes(tiles[0], R_query, GT_COLOUR, 3)
     draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2)
     draw_axes(tiles[1], R_ref, GT_COLOUR, 2)

@@ -75,9 +75,9 @@ def run(params: Params) -> SACPose:
     seed_everything(cfg.seed, cfg.deterministic)
     train_loader = make_loader(SHARDS / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
                                seed=cfg.seed, rank=rank, world_size=world, inplane_p=cfg.augment_inplane_p,
-                               background_p=cfg.augment_background_p)
+                               background_p=cfg.augment_background_p, canonical=params.model.canonical_inplane)
     val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
-                             rank=0, world_size=1) if (SHARDS / "val" / "manifest.json").is_file() else None
+                             rank=0, world_size=1, canonical=params.model.canonical_inplane) if (SHARDS / "val" / "manifest.json").is_file() else None
     model = build_model(params)
     log.info("model: %.2fM parameters, %d train pairs, %d steps per epoch on %d process(es)",
              sum(p.numel() for p in model.parameters()) / 1e6, len(train_loader.dataset), len(train_loader), world)

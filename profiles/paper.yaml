@@ -54,6 +54,8 @@ pack:
 model:
   image_size: 224  # CroCo v2 ViT-B/16 shapes (the paper)
   patch_size: 16  # ViT patch size (power of two: the decoder upsamples by it)
+  canonical_inplane: false  # the paper feeds the images as they are
+  patch_embed: linear  # one linear patch projection, as CroCo (its weights need it)
   embed_dim: 768
   depth: 12
   num_heads: 12
@@ -75,6 +77,7 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
+  keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
 loss:
@@ -112,7 +115,7 @@ evaluate:
   seed: 0  # RANSAC seed of the SIFT baseline
   thresholds_deg: [15.0, 30.0]
   angle_bin_deg: 15.0
-  baselines: [identity, sift]
+  baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
 
 gate:  # regression gate of scheduled retraining: python -m pipeline.gate

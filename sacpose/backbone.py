@@ -38,11 +38,36 @@ class PatchEmbed(nn.Module):
         return self.proj(img).flatten(2).transpose(1, 2)  # (B, N, C)
 
 
+class ConvPatchEmbed(nn.Module):
+    """(B, 3, S, S) -> (B, N, C): log2(p) stride-2 3x3 conv stages, then a 1x1 projection.
+
+    The convolutional stem of Xiao et al. 2021 ("Early convolutions help transformers see
+    better"): a ViT trained from scratch on little data optimises far better with it than with
+    one linear p x p patch projection. Widths double from C / 2^(stages - 1) up to C.
+    """
+
+    def __init__(self, patch_size: int, dim: int):
+        super().__init__()
+        stages = patch_size.bit_length() - 1  # patch_size is a power of two
+        widths = [max(dim >> (stages - 1 - i), 16) for i in range(stages)]
+        layers, width_in = [], 3
+        for width in widths:
+            layers += [nn.Conv2d(width_in, width, 3, stride=2, padding=1, bias=False),
+                       nn.GroupNorm(1, width), nn.GELU()]
+            width_in = width
+        self.stem = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(width_in, dim, 1)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.stem(img)).flatten(2).transpose(1, 2)  # (B, N, C)
+
+
 class ViTBackbone(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.image_size, self.grid = cfg.image_size, cfg.grid_size
-        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.embed_dim)
+        stem = ConvPatchEmbed if cfg.patch_embed == "conv" else PatchEmbed
+        self.patch_embed = stem(cfg.patch_size, cfg.embed_dim)
         self.enc_blocks = nn.ModuleList(
             [Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
         self.enc_norm = layer_norm(cfg.embed_dim)

@@ -31,6 +31,11 @@ class ModelConfig:
     # --- backbone (ViT, patch 16, 2D RoPE) -------------------------------------------------
     image_size: int = _f(64, 32, 1024, "square input size in pixels (multiple of patch_size)")
     patch_size: int = _f(16, 4, 32, "ViT patch size (power of two: the decoder upsamples by it)")
+    canonical_inplane: bool = _f(
+        False, help="turn each input to its canonical in-plane pose (intensity centroid below the mask's) first; "
+                    "folded into dR, unfolded from the prediction")
+    patch_embed: Literal["linear", "conv"] = _f(
+        "linear", help="patch embedding: one linear p x p projection (ViT, CroCo) | a stride-2 conv stem")
     embed_dim: int = _f(128, 16, 2048, "token width C, shared by all modules")
     depth: int = _f(4, 1, 48, "backbone transformer blocks")
     num_heads: int = _f(4, 1, 32, "backbone attention heads")
@@ -55,6 +60,8 @@ class ModelConfig:
     correspondence_heads: int = _f(4, 1, 32, "correspondence attention heads")
     self_attention: bool = _f(True, help="self-attention among query keypoints (ablation 'w/o Self')")
     cross_attention: bool = _f(True, help="cross-attention to reference keypoints (ablation 'w/o Cross')")
+    keypoint_encoder: bool = _f(
+        True, help="add an MLP embedding of each keypoint's (u, v) to its feature before correspondence")
     # --- heads and pose --------------------------------------------------------------------
     regression: Literal["correspondence", "dense", "global"] = _f(
         "correspondence",
@@ -68,6 +75,9 @@ class ModelConfig:
                              f"model.patch_size={self.patch_size}")
         if self.patch_size & (self.patch_size - 1):
             raise ValueError(f"model.patch_size={self.patch_size} must be a power of two")
+        if self.backbone_weights and self.patch_embed != "linear":
+            raise ValueError("model.patch_embed must be 'linear' with model.backbone_weights: "
+                             "CroCo checkpoints hold a linear patch projection")
         for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
             heads = getattr(self, key)
             if self.embed_dim % heads or (self.embed_dim // heads) % 4:

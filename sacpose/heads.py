@@ -14,7 +14,6 @@ Every head maps (features (B, K, C), uv (B, K, 2)) to a dict with at least "dR" 
 
 from __future__ import annotations
 
-import math
 
 import torch
 import torch.nn as nn
@@ -22,17 +21,16 @@ import torch.nn.functional as F
 
 from .attention import Mlp
 from .config import ModelConfig
+from .correspondence import positional_encoding
 from .geometry import rotation_6d_to_matrix, weighted_svd_rotation
 
 DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
-
-
-def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
-    """(..., 3) -> (..., 3 + 6 n_freqs): [x, sin(2^k pi x), cos(2^k pi x)] for k < n_freqs."""
-    freqs = (2.0 ** torch.arange(n_freqs, dtype=x.dtype, device=x.device)) * math.pi  # (F,)
-    ang = (x[..., None] * freqs).flatten(-2)  # (..., 3F)
-    return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
+# Floor of the singular-value sums in the wSVD backward (H has unit norm). The query points lie in
+# a narrow cone about the optical axis, so H is nearly rank one and the in-plane term 1/(s2 + s3)
+# of the gradient is huge: at 1e-6 L_rot's gradient was 35x the mask loss's at initialisation
+# and drowned every other term. 0.05 caps that gain at 20; the value is unchanged.
+SVD_GRADIENT_FLOOR = 0.05
 
 
 def lift_to_query_frame(uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -63,7 +61,7 @@ class CorrespondenceHead(nn.Module):
         out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
         x_r = out[..., :3]  # (B, K, 3) reference frame
         conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)
-        dR = weighted_svd_rotation(x_q, x_r, conf)  # (B, 3, 3): x_r ~ dR @ x_q
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=SVD_GRADIENT_FLOOR)  # (B, 3, 3): x_r ~ dR @ x_q
         return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": depth}
 
 

@@ -27,6 +27,7 @@ from .keypoints import build_keypoint_extractor
 from .losses import total_loss
 from .mask_head import MaskHead
 from .perceptual import build_perceptual
+from .preprocess import image_to_float, mask_to_float
 from .rope import positions_to_uv
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,7 @@ class SACPose(nn.Module):
 
     def forward(self, query_img: torch.Tensor, ref_img: torch.Tensor, symmetric: bool = False,
                 reconstruct: bool = True) -> dict[str, torch.Tensor]:
-        """query_img, ref_img (B, 3, S, S) RGB in [0, 1] -> dict of outputs (layout: module doc).
+        """query_img, ref_img (B, 3, S, S) RGB in [0, 1] (or uint8 0..255) -> dict of outputs (layout: module doc).
 
         mask_logits (2B, 1, S, S); keypoints (2B, K, 2) as (u, v) in [0, 1]; heatmap (2B, K, N)
         (learned keypoints); recon (2B, 3, S, S) if reconstruct; dR (D, 3, 3); for
@@ -61,6 +62,7 @@ class SACPose(nn.Module):
         depth (D, K); D = 2B if symmetric else B.
         """
         B = query_img.shape[0]
+        query_img, ref_img = image_to_float(query_img), image_to_float(ref_img)
         pos = self.backbone.pos
         x = self.backbone(torch.cat([query_img, ref_img], dim=0))  # (2B, N, C)
         x = self.interaction(x, pos)  # (2B, N, C)
@@ -87,12 +89,13 @@ class SACPose(nn.Module):
     def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Symmetric training step: both images act as query. Returns "loss" and logged terms.
 
-        batch: query, ref (B, 3, S, S) in [0, 1]; query_mask, ref_mask (B, 1, S, S) in {0, 1};
+        batch: query, ref (B, 3, S, S) in [0, 1] or uint8; query_mask, ref_mask (B, 1, S, S) in {0, 1};
         dR (B, 3, 3) = R_ref @ R_query^T.
         """
-        out = self(batch["query"], batch["ref"], symmetric=True)
-        images = torch.cat([batch["query"], batch["ref"]], dim=0)  # (2B, 3, S, S)
-        masks = torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0)  # (2B, 1, S, S)
+        images = image_to_float(torch.cat([batch["query"], batch["ref"]], dim=0))  # (2B, 3, S, S)
+        B = batch["query"].shape[0]
+        out = self(images[:B], images[B:], symmetric=True)
+        masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
         return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual)
 

@@ -25,7 +25,7 @@ import torch
 from .checkpoint import CheckpointError, load_model
 from .geometry import matrix_to_axis_angle, matrix_to_quaternion
 from .model import SACPose
-from .preprocess import prepare_view
+from .preprocess import canonical_turn_deg, prepare_view, unfold_turns
 
 
 class InputError(ValueError):
@@ -85,19 +85,21 @@ def read_rgba(image_path: Path, mask_path: Path | None = None) -> np.ndarray:
     return canvas
 
 
-def model_inputs(rgba: np.ndarray, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    image, mask, _ = prepare_view(rgba, size)
+def model_inputs(rgba: np.ndarray, size: int, turn_deg: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    image, mask, _ = prepare_view(rgba, size, theta_deg=turn_deg)
     return image, mask
 
 
 @torch.no_grad()
 def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Prediction:
+    """dR between the two images as given; a model with canonical_inplane sees them canonically turned."""
     size = model.cfg.image_size
-    query, _ = model_inputs(query_rgba, size)
-    ref, _ = model_inputs(ref_rgba, size)
+    turns = [canonical_turn_deg(rgba) if model.cfg.canonical_inplane else 0.0 for rgba in (query_rgba, ref_rgba)]
+    query, _ = model_inputs(query_rgba, size, turns[0])
+    ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model(query[None], ref[None], symmetric=False, reconstruct=False)
     confidence = out.get("confidence")
-    return Prediction(out["dR"][0].double().numpy(),
+    return Prediction(unfold_turns(out["dR"][0].double().numpy(), *turns),
                       float(confidence.mean()) if confidence is not None else float("nan"))
 
 

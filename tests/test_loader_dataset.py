@@ -29,12 +29,14 @@ def view_R(dataset, source, index, side):
 def test_sample_is_the_model_batch_contract(packed):
     dataset = PairDataset(packed["shards"] / "test", S)
     sample = dataset[3]
-    assert set(sample) == {"query", "ref", "query_mask", "ref_mask", "dR", "pair_id", "object_id", "category"}
+    assert set(sample) == {"query", "ref", "query_mask", "ref_mask", "dR", "pair_id", "object_id", "category",
+                           "query_canonical_deg", "ref_canonical_deg"}
     for key, shape in (("query", (3, S, S)), ("ref", (3, S, S)), ("query_mask", (1, S, S)),
                        ("ref_mask", (1, S, S)), ("dR", (3, 3))):
-        assert sample[key].dtype == torch.float32 and tuple(sample[key].shape) == shape, key
-    assert 0 <= sample["query"].min() and sample["query"].max() <= 1 and sample["ref"].max() <= 1
-    assert set(torch.unique(sample["query_mask"]).tolist()) == {0.0, 1.0}
+        dtype = torch.float32 if key == "dR" else torch.uint8  # images: the model converts on its device
+        assert sample[key].dtype == dtype and tuple(sample[key].shape) == shape, key
+    assert sample["query"].max() > 1  # 0..255, not [0, 1]
+    assert set(torch.unique(sample["query_mask"]).tolist()) == {0, 1}
     dR = sample["dR"].double()
     assert torch.allclose(dR @ dR.T, torch.eye(3, dtype=torch.float64), atol=1e-6)
     assert isinstance(sample["pair_id"], int) and sample["category"] == "gamma"
@@ -165,3 +167,35 @@ def test_unperturbed_sample_dR_is_the_stored_camera_dR(packed):
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
         assert np.allclose(dR, R_r @ R_q.T, atol=1e-6)
         assert np.isclose(rotation_angle_deg(dR), dataset.pairs["angle_deg"][index], atol=1e-3)
+
+
+def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
+    """canonical=True: each image is turned on to its canonical pose and dR follows the turned cameras."""
+    from pipeline.augment import make_background
+    from pipeline.shards import decode_view
+    from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view, unfold_turns
+
+    source = input_views(packed["views"])
+    plain = PairDataset(packed["shards"] / "test", 64)
+    canonical = PairDataset(packed["shards"] / "test", 64, canonical=True)
+    for index in range(6):
+        sample, before = canonical[index], plain[index]
+        turns = canonical.canonical_turns(index)
+        assert (sample["query_canonical_deg"], sample["ref_canonical_deg"]) == pytest.approx(turns)
+        assert before["query_canonical_deg"] == before["ref_canonical_deg"] == 0.0
+        p_query, p_ref = canonical.perturbations(index)
+        R_q = fold_inplane(view_R(canonical, source, index, "query"), p_query.theta_deg + turns[0])
+        R_r = fold_inplane(view_R(canonical, source, index, "ref"), p_ref.theta_deg + turns[1])
+        assert np.allclose(sample["dR"].double().numpy(), R_r @ R_q.T, atol=1e-6)
+        # unfolding the canonical label gives back the label of the images as stored
+        assert np.allclose(unfold_turns(sample["dR"].double().numpy(), *turns), before["dR"].double().numpy(),
+                           atol=1e-6)
+        # the image is the stored view turned by the same total angle the label folds in
+        view = int(canonical.pairs["ref"][index])
+        stored = decode_view(canonical.view_png(view))
+        turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), canonical_turn_deg(stored),
+                                    make_background(p_ref.bg_kind, p_ref.bg_seed, 64),
+                                    (canonical.view_x0[view], canonical.view_y0[view]),
+                                    tuple(canonical.view_principal[view]), uint8=True)
+        assert torch.equal(turned, sample["ref"])
+        assert abs((canonical_turn_deg(stored) - p_ref.theta_deg - turns[1] + 180) % 360 - 180) < 1e-6

@@ -133,7 +133,7 @@ def test_stored_crops_are_lossless(packed):
             mask = cv2.imdecode(np.frombuffer(record["mask_png"], np.uint8), cv2.IMREAD_GRAYSCALE)
             background = augment.make_background(perturbation.bg_kind, perturbation.bg_seed, 48)
             image, image_mask, _ = prepare_view(np.dstack([rgb, mask]), 48, theta_deg=perturbation.theta_deg,
-                                                background=background)
+                                                background=background, uint8=True)
             assert np.array_equal(sample[side].numpy(), image.numpy())
             assert np.array_equal(sample[f"{side}_mask"].numpy(), image_mask.numpy())
 

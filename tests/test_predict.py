@@ -112,3 +112,33 @@ def test_model_file_of_another_version_is_refused(files, tmp_path):
     result = _cli("--model", tmp_path / "future.pt", "--query", root / "query.png", "--ref", root / "ref.png")
     assert result.returncode == 2
     assert f"format version {FORMAT_VERSION + 1}, this code reads version {FORMAT_VERSION}" in result.stderr
+
+
+def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(files):
+    """With canonical_inplane the prediction follows a turn of the reference by construction:
+    turning the reference counter-clockwise by theta changes dR to Rz(-theta) dR."""
+    from dataclasses import replace
+
+    from sacpose.geometry import angular_error_deg
+    from sacpose.preprocess import fold_inplane, rotation_about, warp
+
+    root, _ = files
+    torch.manual_seed(0)
+    model = SACPose(replace(TINY, canonical_inplane=True), LossConfig()).eval()
+    query, ref = read_rgba(root / "query.png"), read_rgba(root / "ref.png")
+    base = predict(model, query, ref).dR
+    plain = SACPose(TINY, LossConfig()).eval()
+    plain_base = predict(plain, query, ref).dR
+
+    def error(a, b):
+        return float(angular_error_deg(torch.from_numpy(a), torch.from_numpy(b)))
+
+    errors, plain_errors = [], []
+    for theta in (35.0, -120.0, 170.0):
+        turned = warp(ref, rotation_about(theta, (48.0, 48.0)), 96)  # about the principal point
+        turn = fold_inplane(np.eye(3), theta)
+        errors.append(error(turn @ base, predict(model, query, turned).dR))
+        plain_errors.append(error(turn @ plain_base, predict(plain, query, turned).dR))
+    # what is left is resampling the 32 px input twice instead of once
+    assert max(errors) < 5.0, errors
+    assert min(plain_errors) > 20.0, plain_errors  # an untrained plain model has no such guarantee

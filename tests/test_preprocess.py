@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view, rot_z,
-                                rotation_about, warp)
+from sacpose.preprocess import (canonical_turn_deg, composite, crop_transform, fold_inplane, mask_outline,
+                                prepare_view, rot_z, unfold_turns,
+                                rotation_about, warp, image_to_float, mask_to_float)
 from tests.synthetic_views import intrinsics, look_at
 
 N = 96
@@ -144,3 +145,73 @@ def test_bad_inputs_raise():
         prepare_view(np.zeros((8, 8, 4), np.uint8), 8, background=np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(ValueError, match="R must have shape"):
         fold_inplane(np.eye(2), 10.0)
+
+
+def test_uint8_view_is_the_float_view_before_scaling():
+    rgba = np.zeros((64, 64, 4), np.uint8)
+    rgba[20:40, 10:50] = (200, 100, 50, 255)
+    background = np.full((32, 32, 3), (0, 40, 255), np.uint8)
+    image, mask, transform = prepare_view(rgba, 32, theta_deg=30.0, background=background)
+    image8, mask8, transform8 = prepare_view(rgba, 32, theta_deg=30.0, background=background, uint8=True)
+    assert image8.dtype == mask8.dtype == torch.uint8 and np.array_equal(transform, transform8)
+    assert torch.equal(image_to_float(image8), image) and torch.equal(mask_to_float(mask8, image), mask)
+    assert image_to_float(image) is image  # float input passes through
+
+
+def test_model_gives_the_same_rotation_for_uint8_and_float_images():
+    from sacpose.config import ModelConfig
+    from sacpose.model import SACPose
+
+    torch.manual_seed(0)
+    model = SACPose(ModelConfig(image_size=32, patch_size=16, embed_dim=32, depth=1, num_heads=2,
+                                interaction_depth=1, keypoint_depth=1, correspondence_depth=1, n_kpt=4)).eval()
+    query8 = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    ref8 = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    dR8 = model.predict_rotation(query8, ref8)
+    dR = model.predict_rotation(query8.float() / 255, ref8.float() / 255)
+    assert torch.allclose(dR8, dR, atol=1e-6)
+
+
+def lit_object(size=96, angle_deg=25.0):
+    """(size, size, 4) RGBA: an elongated object whose bright end points along ``angle_deg``."""
+    rgba = np.zeros((size, size, 4), np.uint8)
+    cv2.ellipse(rgba, (size // 2, size // 2), (size // 3, size // 8), angle_deg, 0, 360, (60, 60, 60, 255), -1)
+    end = np.array([size / 2, size / 2]) + size / 5 * np.array([np.cos(np.deg2rad(angle_deg)),
+                                                                 np.sin(np.deg2rad(angle_deg))])
+    cv2.circle(rgba, tuple(int(v) for v in end), size // 10, (250, 230, 200, 255), -1)
+    return rgba
+
+
+@pytest.mark.parametrize("angle", [25.0, -60.0, 100.0])
+def test_canonical_turn_undoes_any_inplane_turn(angle):
+    rgba = lit_object(angle_deg=angle)
+    canonical = canonical_turn_deg(rgba)
+    for theta in (0.0, 30.0, -75.0, 120.0, 179.0, -150.0):
+        turned = warp(rgba, rotation_about(theta, (N / 2, N / 2)), N)
+        total = theta + canonical_turn_deg(turned)
+        assert abs((total - canonical + 180.0) % 360.0 - 180.0) < 1.0, (angle, theta)
+
+
+def test_canonical_pose_has_the_bright_side_straight_down():
+    rgba = lit_object(angle_deg=25.0)
+    turned = warp(rgba, rotation_about(canonical_turn_deg(rgba), (N / 2, N / 2)), N)
+    assert abs(canonical_turn_deg(turned)) < 1.0  # already canonical
+    rows, cols = np.nonzero(turned[..., 3] >= 128)
+    bright_rows, bright_cols = np.nonzero(turned[..., 0] > 200)
+    assert bright_rows.mean() > rows.mean() + 10 and abs(bright_cols.mean() - cols.mean()) < 1.5
+    assert canonical_turn_deg(np.zeros((8, 8, 4), np.uint8)) == 0.0  # empty
+    flat = np.zeros((8, 8, 4), np.uint8)
+    flat[2:6, 2:6] = 255
+    assert canonical_turn_deg(flat) == 0.0  # no shading, no orientation
+    with pytest.raises(ValueError, match="rgba"):
+        canonical_turn_deg(np.zeros((8, 8), np.uint8))
+
+
+def test_unfold_turns_inverts_folding_both_images():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        R_q, R_r = (np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(2))
+        R_q, R_r = R_q * np.linalg.det(R_q), R_r * np.linalg.det(R_r)
+        t_q, t_r = rng.uniform(-180, 180, 2)
+        folded = fold_inplane(R_r, t_r) @ fold_inplane(R_q, t_q).T
+        assert np.allclose(unfold_turns(folded, t_q, t_r), R_r @ R_q.T, atol=1e-12)
