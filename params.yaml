@@ -44,7 +44,7 @@ pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 24
+  train_pairs_per_object: 48
   eval_pairs_per_object: 12
   shard_mb: 64.0
   background_dir: null
@@ -55,21 +55,21 @@ model:
   canonical_inplane: true  # turn each input so its intensity centroid is below its mask centroid (ORB's orientation); folded into dR
   patch_embed: conv  # stride-2 conv stem (trains from scratch far better) | linear (ViT, CroCo weights)
   embed_dim: 128  # token width C, shared by all modules
-  depth: 4  # backbone transformer blocks
+  depth: 2  # backbone transformer blocks
   num_heads: 4  # backbone attention heads
   mlp_ratio: 4.0  # hidden width of every MLP / embed_dim
   rope_base: 100.0  # RoPE frequency base (CroCo v2 uses RoPE100)
   backbone_weights: null  # local CroCo checkpoint for the backbone; None = random init
-  interaction_depth: 3  # feature interaction blocks L
+  interaction_depth: 2  # feature interaction blocks L
   interaction_heads: 4  # feature interaction attention heads
-  keypoints: learned  # learned queries (paper) | every patch (ablation 'dense') | random points (ablation)
+  keypoints: dense  # every patch (ablation "dense"; at a 4x4 grid 48 learned queries oversample 16 patches at 2.3x the cost) | learned (paper) | random
   n_kpt: 48  # number of keypoints N_kpt (ignored for keypoints=dense)
   keypoint_depth: 4  # keypoint blocks (cross-attn to patches, self-attn, FFN)
   keypoint_heads: 4  # keypoint attention heads
   keypoint_tau: 0.1  # temperature of the cosine-similarity heatmap softmax
   splat_sigma: 0.15  # Gaussian splat sigma in [0, 1] image units
   decoder_dim: 64  # channels of the first upsampling stage (halved per stage, min 16)
-  correspondence_depth: 4  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)
+  correspondence_depth: 2  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)
   correspondence_heads: 4  # correspondence attention heads
   self_attention: true  # self-attention among query keypoints (ablation 'w/o Self')
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
@@ -93,7 +93,7 @@ train:
   epochs: 12
   batch_size: 16  # pairs per step per process
   optimizer: adamw
-  lr: 0.001
+  lr: 0.0003
   weight_decay: 0.05
   schedule: cosine
   warmup_steps: 100
@@ -101,7 +101,7 @@ train:
   step_gamma: 0.1
   grad_clip: 1.0  # max gradient norm; 0 = off
   workers: 0  # DataLoader workers; on 2 CPU cores the model, not decoding, is the cost
-  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR
+  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR (no effect with model.canonical_inplane: the canonical turn replaces it)
   augment_background_p: 0.5  # per image: random background behind the mask
   device: auto
   amp: false  # bfloat16 autocast on CUDA

@@ -77,7 +77,7 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
-  keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
+  keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
 loss:

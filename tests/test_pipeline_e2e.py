@@ -93,11 +93,12 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
     assert ran_stages(output) == STAGES
     report = json.loads((workdir / "metrics" / "eval.json").read_text())
     assert set(report) == {"test", "val"}
-    for method in ("sacpose", "identity", "sift"):
+    for method in ("sacpose", "identity", "canonical", "sift"):
         summary = report["test"][method]
         assert summary["pairs"] > 0 and 0 <= summary["mae_deg"] <= 180
         assert list(summary["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
+
     assert "sacpose" in dvc(workdir, "metrics", "show")
 
 

@@ -1,0 +1,48 @@
+"""pipeline.evaluate: a canonical-turn model's predictions come back in the frames of the packed images."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline import evaluate
+from pipeline.loader import PairDataset, make_loader
+from pipeline.params import parse_params
+from sacpose.config import LossConfig, ModelConfig
+from sacpose.model import SACPose
+from sacpose.training import rotation_errors
+from tests.synthetic_views import build_packed
+
+TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
+                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
+                   decoder_dim=16)
+
+
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory):
+    return build_packed(tmp_path_factory.mktemp("packed"))
+
+
+@pytest.mark.parametrize("canonical", [False, True])
+def test_model_predictions_are_unfolded_to_the_packed_frames(packed, canonical):
+    torch.manual_seed(0)
+    model = SACPose(replace(TINY, canonical_inplane=canonical), LossConfig()).eval()
+    params = parse_params({"train": {"batch_size": 5}})
+    split_dir = packed["shards"] / "test"
+    dataset = PairDataset(split_dir, 32, augment=False)
+    result = evaluate.run_model(model, split_dir, params, torch.device("cpu"))
+    errors = evaluate.score(evaluate.ground_truth(dataset), result.dR)
+    # the same model scored in the frames it saw (error angles do not depend on the frame)
+    seen = rotation_errors(model, make_loader(split_dir, 32, 5, canonical=canonical), torch.device("cpu"))
+    by_id = dict(zip(seen["pair_id"].tolist(), seen["error_deg"]))
+    assert np.allclose(errors, [by_id[int(p)] for p in dataset.pairs["pair_id"]], atol=1e-3)
+
+
+def test_canonical_baseline_is_identity_between_the_canonically_turned_images(packed):
+    dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
+    result = evaluate.run_canonical(dataset)
+    canonical = PairDataset(packed["shards"] / "test", 32, augment=False, canonical=True)
+    for i in range(len(dataset)):
+        label = canonical[i]["dR"].double().numpy()  # dR between the turned images
+        assert np.isclose(evaluate.score(evaluate.ground_truth(dataset)[i:i + 1], result.dR[i:i + 1])[0],
+                          np.degrees(np.arccos(np.clip((np.trace(label) - 1) / 2, -1, 1))), atol=1e-3)
