@@ -47,6 +47,7 @@ pack:
   train_pairs_per_object: 48
   eval_pairs_per_object: 12
   shard_mb: 64.0
+  image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
   background_dir: null
 
 model:

@@ -11,7 +11,7 @@ p = 0.5, uint8 tensors as the model takes them, collate into batches) for three 
 - ``png_folder_render``: the baseline: a folder holding the render's own PNG files, one
   file per image (``<object>/<view>_rgb.png`` and ``_mask.png``), read with open/read and
   decoded with the same OpenCV calls; the same ``prepare_view`` then crops the full image;
-- ``png_folder_crops``: the exact PNG bytes the shards hold, one file per view: isolates
+- ``png_folder_crops``: the exact view bytes the shards hold (LZ4 by default), one file per view: isolates
   the container (mapping vs a file per image) from what pack stores.
 
 All three share the sampler order, the perturbations (drawn from (seed, epoch, index)),
@@ -89,11 +89,11 @@ class RenderFolderPairs(Timed, PairDataset):
                                          self._process_state()["backgrounds"])
         image, image_mask, _ = prepare_view(rgba, self.image_size, None, perturbation.theta_deg, background, uint8=True,
                                             principal_point=tuple(self.view_principal[view]))
-        return image, image_mask, fold_inplane(self.view_R[view], perturbation.theta_deg)
+        return image, image_mask, fold_inplane(self.view_R[view], perturbation.theta_deg), 0.0  # no canonical turn
 
 
 class CropFolderPairs(Timed, PairDataset):
-    """The shards' own PNG bytes, one file per view: only the container differs from ``shards``."""
+    """The shards' own view bytes (LZ4 or PNG), one file per view: only the container differs from ``shards``."""
 
     def __init__(self, folder: Path, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -193,7 +193,7 @@ def breakdown(dataset: PairDataset, samples: int, batch_size: int, render_datase
             data = dataset.view_png(view)
             t = tick("read bytes (mmap slice)", t)
             rgba = decode_view(data)
-            t = tick("PNG decode (RGBA crop)", t)
+            t = tick("decode (RGBA crop, pack.image_codec)", t)
             outline = dataset.view_outline[dataset.view_outline_start[view]:dataset.view_outline_start[view + 1]]
             transform = crop_transform(outline, S, int(dataset.view_size[view]), p.theta_deg,
                                        tuple(dataset.view_principal[view]))

@@ -90,7 +90,7 @@ class PairDataset(Dataset):
             columns = []
             for entry in self.shards:
                 table = open_table(self.split_dir, entry, "views")
-                columns.append(binary_column(table, "rgba_png") + (table,))  # keep the table: it owns the map
+                columns.append(binary_column(table, "rgba") + (table,))  # keep the table: it owns the map
             images = ()
             if self.backgrounds:
                 table = open_table(self.split_dir, self.backgrounds, "backgrounds")

@@ -150,7 +150,7 @@ class _ShardBuffer:
             png, x0, y0, area, outline = encoded[i]
             v = views[i]
             for key, value in (("object_id", object_id), ("category", category), ("view", v["view"]),
-                               ("image_size", v["image_size"]), ("x0", x0), ("y0", y0), ("rgba_png", png),
+                               ("image_size", v["image_size"]), ("x0", x0), ("y0", y0), ("rgba", png),
                                ("R", v["R"]), ("K", v["K"]), ("cam_pos", v["cam_pos"]), ("mask_area", area),
                                ("outline", outline)):
                 self.views[key].append(value)
@@ -169,8 +169,8 @@ class _ShardBuffer:
         return len(row_of)
 
 
-def _encode_object(views: list[dict[str, Any]], pool: ThreadPoolExecutor) -> list[tuple]:
-    return list(pool.map(lambda v: encode_view(v["rgb_png"], v["mask_png"]), views))
+def _encode_object(views: list[dict[str, Any]], pool: ThreadPoolExecutor, codec: str) -> list[tuple]:
+    return list(pool.map(lambda v: encode_view(v["rgb_png"], v["mask_png"], codec), views))
 
 
 def pack_split(name: str, objects: Mapping[str, str], source: ViewSource, config: PackConfig,
@@ -209,7 +209,7 @@ def pack_split(name: str, objects: Mapping[str, str], source: ViewSource, config
             if wrong:
                 raise PackError(f"views of {object_id!r} have category {', '.join(wrong)} but the split says "
                                 f"{category!r} (mesh index changed after render? rerun render)")
-            encoded = _encode_object(views, pool)
+            encoded = _encode_object(views, pool, config.image_codec)
             R = np.array([v["R"] for v in views], dtype=np.float64).reshape(-1, 3, 3)
             areas = np.array([e[3] for e in encoded])
             pairs, angles = select_pairs(object_id, R, areas, config, train)

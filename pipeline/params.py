@@ -60,6 +60,8 @@ class PackConfig:
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})
+    # How view crops are stored: lz4 (raw RGBA, LZ4 frame: decodes 9x faster than PNG, 1.6x its size) | png
+    image_codec: Literal["lz4", "png"] = "lz4"
     # Optional folder of background images for the fixed test/val perturbation (replaces the synthetic
     # colour/gradient/noise there); training always draws synthetic backgrounds, so test images stay unseen.
     background_dir: str | None = None

@@ -44,8 +44,13 @@ import pyarrow as pa
 from pipeline.files import atomic_path, sha256_file, write_atomic
 from sacpose.preprocess import mask_outline
 
-SHARD_SCHEMA_VERSION = 1
+SHARD_SCHEMA_VERSION = 2  # 2: view crops as "rgba" in either codec (1 had PNG-only "rgba_png")
 PNG_COMPRESSION = 3  # zlib level: decode speed is the same for 1..9, level 3 is ~3% smaller than 1
+# View crop codecs (pack.image_codec). lz4: b"RGBA", uint32 height, width (little-endian), then the
+# LZ4 frame of the raw RGBA bytes. On the default crops it is 1.6x the size of PNG and decodes 9x
+# faster (0.021 vs 0.184 ms a view); png: an RGBA PNG, the smallest.
+LZ4_MAGIC = b"RGBA"
+_LZ4 = pa.Codec("lz4")
 
 VIEWS_SCHEMA = pa.schema([
     ("object_id", pa.string()),
@@ -54,7 +59,7 @@ VIEWS_SCHEMA = pa.schema([
     ("image_size", pa.int32()),          # side of the full square render
     ("x0", pa.int32()),                  # where the stored crop's pixel (0, 0) lies in the render
     ("y0", pa.int32()),
-    ("rgba_png", pa.binary()),           # RGBA PNG of the object's box: render over black, alpha = mask
+    ("rgba", pa.binary()),               # RGBA of the object's box (LZ4 or PNG): render over black, alpha = mask
     ("R", pa.list_(pa.float64(), 9)),    # row-major world-to-camera (OpenCV)
     ("K", pa.list_(pa.float64(), 9)),
     ("cam_pos", pa.list_(pa.float64(), 3)),
@@ -106,8 +111,23 @@ def decode_png(data, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     return array
 
 
-def encode_view(rgb_png: bytes, mask_png: bytes) -> tuple[bytes, int, int, int, list[int]]:
-    """A render's RGB and mask PNGs as (RGBA PNG of the object's box, x0, y0, mask pixels, outline).
+def encode_rgba(rgba: np.ndarray, codec: str = "lz4") -> bytes:
+    """(h, w, 4) uint8 RGBA -> stored bytes in ``codec`` ("lz4" or "png"); :func:`decode_view` reverses it."""
+    if codec == "lz4":
+        h, w = rgba.shape[:2]
+        header = LZ4_MAGIC + np.array([h, w], dtype="<u4").tobytes()
+        return header + _LZ4.compress(np.ascontiguousarray(rgba).tobytes(), asbytes=True)
+    if codec == "png":
+        ok, png = cv2.imencode(".png", cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA),
+                               [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+        if not ok:
+            raise ValueError("PNG encoding failed")
+        return png.tobytes()
+    raise ValueError(f"unknown image codec {codec!r} (known: lz4, png)")
+
+
+def encode_view(rgb_png: bytes, mask_png: bytes, codec: str = "lz4") -> tuple[bytes, int, int, int, list[int]]:
+    """A render's RGB and mask PNGs as (RGBA of the object's box in ``codec``, x0, y0, mask pixels, outline).
 
     The box covers every non-black pixel and every mask pixel, so nothing outside it
     differs from "black, no object". An empty view is a 1x1 transparent pixel at (0, 0).
@@ -122,16 +142,21 @@ def encode_view(rgb_png: bytes, mask_png: bytes) -> tuple[bytes, int, int, int, 
     x, y, w, h = cv2.boundingRect(((bgr.max(axis=2) > 0) | mask).astype(np.uint8))
     if w == 0 or h == 0:
         x, y, w, h = 0, 0, 1, 1
-    bgra = np.dstack([bgr[y:y + h, x:x + w], alpha[y:y + h, x:x + w]])
-    ok, png = cv2.imencode(".png", bgra, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-    if not ok:
-        raise ValueError("PNG encoding failed")
+    rgba = np.dstack([cv2.cvtColor(bgr[y:y + h, x:x + w], cv2.COLOR_BGR2RGB), alpha[y:y + h, x:x + w]])
     outline = mask_outline(alpha[y:y + h, x:x + w], (x, y))  # integer pixel corners
-    return png.tobytes(), x, y, int(mask.sum()), outline.round().astype(np.int64).reshape(-1).tolist()
+    return encode_rgba(rgba, codec), x, y, int(mask.sum()), outline.round().astype(np.int64).reshape(-1).tolist()
 
 
 def decode_view(data) -> np.ndarray:
-    """(h, w, 4) uint8 RGBA of a stored view crop (alpha = mask)."""
+    """(h, w, 4) uint8 RGBA of a stored view crop (alpha = mask), in either codec."""
+    head = bytes(data[:12])
+    if head[:4] == LZ4_MAGIC:
+        h, w = (int(v) for v in np.frombuffer(head[4:12], dtype="<u4"))
+        try:
+            raw = _LZ4.decompress(data[12:], decompressed_size=h * w * 4, asbytes=True)
+        except (OSError, ValueError) as err:
+            raise ValueError(f"stored view is not a valid LZ4 RGBA crop ({h}x{w}): {err}") from None
+        return np.frombuffer(raw, dtype=np.uint8).reshape(h, w, 4)
     bgra = decode_png(data, cv2.IMREAD_UNCHANGED)
     if bgra.ndim != 3 or bgra.shape[2] != 4:
         raise ValueError(f"stored view is not RGBA: shape {bgra.shape}")

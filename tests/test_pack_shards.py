@@ -7,13 +7,15 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pytest
+import torch
 import yaml
 
 from pipeline import augment
 from pipeline import pack as pack_stage
 from pipeline.loader import PairDataset
+from pipeline.shards import (SHARD_SCHEMA_VERSION, ShardError, decode_view, encode_rgba, open_table, read_manifest,
+                             verify_split)
 from pipeline.params import PackConfig
-from pipeline.shards import ShardError, open_table, read_manifest, verify_split
 from sacpose.preprocess import prepare_view
 from tests.synthetic_views import build_packed, input_views
 
@@ -46,7 +48,7 @@ def test_same_inputs_give_byte_identical_shards(packed, tmp_path):
 def test_manifest_lists_every_file_with_rows_and_sha256(packed):
     for name in ("train", "val", "test"):
         manifest = verify_split(packed["shards"] / name)
-        assert manifest["split"] == name and manifest["schema_version"] == 1
+        assert manifest["split"] == name and manifest["schema_version"] == SHARD_SCHEMA_VERSION
         assert manifest["split_digest"] == json.loads(packed["split"].read_text())["digest"]
         for shard in manifest["shards"]:
             for kind in ("views", "pairs"):
@@ -187,3 +189,21 @@ def test_input_view_shard_not_matching_the_render_manifest_is_an_error(packed, t
     victim.write_bytes(bytes(data))
     with pytest.raises(pack_stage.PackError, match=f"{victim.name}: view shard missing or not matching"):
         build_packed(tmp_path)
+
+
+@pytest.mark.parametrize("codec", ["lz4", "png"])
+def test_view_codecs_round_trip_and_reject_garbage(codec):
+    rgba = np.random.default_rng(0).integers(0, 256, (13, 21, 4), dtype=np.uint8)
+    data = encode_rgba(rgba, codec)
+    assert np.array_equal(decode_view(np.frombuffer(data, np.uint8)), rgba)  # as the loader slices the map
+    with pytest.raises(ValueError, match="LZ4|PNG"):
+        decode_view(data[: len(data) // 2] if codec == "lz4" else b"garbage" + data[7:])
+
+
+def test_png_codec_packs_the_same_pixels(packed, tmp_path):
+    """pack.image_codec changes the bytes, never the samples."""
+    png = build_packed(tmp_path / "png", PackConfig(train_pairs_per_object=10, eval_pairs_per_object=8, image_codec="png"))
+    lz4, other = PairDataset(packed["shards"] / "test", 32), PairDataset(png["shards"] / "test", 32)
+    assert lz4.view_png(0)[:4].tobytes() == b"RGBA" and other.view_png(0)[:4].tobytes() == b"\x89PNG"
+    for index in range(4):
+        assert torch.equal(lz4[index]["ref"], other[index]["ref"]) and torch.equal(lz4[index]["dR"], other[index]["dR"])
