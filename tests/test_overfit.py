@@ -2,8 +2,8 @@
 
 8 fixed pairs of a small pyrender render of a coloured, asymmetric object (cameras from
 `render.sample_cameras`, R world-to-camera OpenCV, dR = R_ref @ R_query^T), cropped around the
-mask and resized as the loader does (`sacpose.preprocess.prepare_view`); the default model
-preset trains for at most 300 CPU steps and must bring the pairs' mean rotation error (eval
+mask and resized as the loader does (`sacpose.preprocess.prepare_view`); the model of
+params.yaml trains for at most 300 CPU steps and must bring the pairs' mean rotation error (eval
 mode, `predict_rotation`, query side only) below 10 degrees.
 
 What an inconsistency does here (checked by patching the code once, not kept as tests):
@@ -20,13 +20,15 @@ Run with `-s` to see the curve.
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import trimesh
 
-from sacpose import ModelConfig, SACPose, angular_error_deg
+from pipeline.params import load_params
+from sacpose import SACPose, angular_error_deg
 from sacpose.preprocess import prepare_view
 
 render = pytest.importorskip("render")
@@ -91,7 +93,7 @@ def eval_error(model: SACPose, batch) -> float:
 def overfit(batch, max_steps: int = MAX_STEPS) -> tuple[SACPose, list[tuple[int, float]]]:
     """Train the default preset on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
     torch.manual_seed(0)
-    model = SACPose(ModelConfig())
+    model = SACPose(load_params(Path(__file__).resolve().parents[1] / "params.yaml").model)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
     warmup = 20  # linear warm-up, then cosine decay over max_steps
     sched = torch.optim.lr_scheduler.LambdaLR(
