@@ -175,6 +175,23 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
     assert ran_stages(output) == STAGES
     shown = dvc(workdir, "exp", "show", "--json")
     assert "external" in shown and str(root) in shown
+    # the experiment's commit holds its metrics (git-tracked, cache: false), so exp show has numbers
+    experiment = _find(json.loads(shown), lambda d: d.get("name") == "external")
+    scores = _find(experiment, lambda d: "metrics/eval.json" in d)["metrics/eval.json"]["data"]
+    assert 0 <= scores["test"]["sacpose"]["mae_deg"] <= 180
+
+
+def _find(tree, match):
+    """The first dict in a JSON tree (depth first) for which ``match`` is true."""
+    if isinstance(tree, dict):
+        if match(tree):
+            return tree
+        tree = list(tree.values())
+    for child in tree if isinstance(tree, list) else ():
+        found = _find(child, match)
+        if found is not None:
+            return found
+    return None
 
 
 def _train(workdir: Path, kill_after_epoch: int | None = None) -> subprocess.CompletedProcess | None:
