@@ -313,11 +313,9 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--pairs", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0, help="which pairs (and, for train, which augmentation)")
-    parser.add_argument("--canonical", action="store_true", help="turn each image to its canonical pose, "
-                        "as a model with model.canonical_inplane sees it")
     parser.add_argument("--out", type=Path, default=Path("reports/pack_pairs.png"))
     args = parser.parse_args(argv)
-    dataset = PairDataset(args.split_dir, args.image_size, seed=args.seed, canonical=args.canonical)
+    dataset = PairDataset(args.split_dir, args.image_size, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     indices = np.sort(rng.choice(len(dataset), size=min(args.pairs, len(dataset)), replace=False))
     sheet = preview(dataset, indices)
