@@ -6,6 +6,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   source: procedural
   seed: 0
   objects_per_category: 20
+  assemblies: 0  # random part assemblies (category "assembly") added for training diversity
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -22,7 +23,7 @@ render:
   light_elevation_range_deg: [10.0, 90.0]
   ambient_range: [0.3, 0.6]
   antialias: false  # pyrender 4x MSAA / Workbench 8 samples; off is ~2.5x faster on CPU GL and RGB edges match the mask
-  save_depth: false  # store 16-bit depth PNGs (millimetres)
+  save_depth: true  # store 16-bit depth PNGs (millimetres); pack carries them to the surface-point targets of L_geo
   workers: 0  # render processes; 0 = cores
   seed: 0
   max_faces: 1000000  # objects above are rejected
@@ -38,6 +39,7 @@ split:
   seed: 0
   test_categories: []
   test_category_count: 3
+  train_only_categories: [assembly]  # never unseen: the procedural assemblies are training diversity, not a category
   val_fraction: 0.1
 
 pack:
@@ -76,6 +78,7 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
+  points: object  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
@@ -88,6 +91,7 @@ loss:
   rec_pixel_weight: 5.0  # lambda_1: masked pixel MSE inside L_rec
   rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
   vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
+  geometry_weight: 1.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object and render.save_depth); 0 = off
 
 train:
   seed: 0

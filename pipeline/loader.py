@@ -9,6 +9,10 @@ uint8, not float: a quarter of the bytes through worker queues, collate and the 
 device; the model converts on its device (``sacpose.preprocess.image_to_float``).
     dR                    (3, 3) float32, R_ref' @ R_query'^T after the in-plane turns
     query_canonical_deg, ref_canonical_deg (float): turn applied beyond the perturbation (0 unless canonical)
+    query_points, ref_points (G^2, 3) float32, query_points_weight, ref_points_weight (G^2,):
+                          only with ``points_grid=G``: each input patch's object-centred surface point in
+                          its camera's (turned) axes and its object coverage, from the rendered depth
+                          (``sacpose.preprocess.patch_surface_points``; weight 0 where no depth was packed)
     pair_id (int), object_id (str), category (str)
 
 ``canonical=True`` (``model.canonical_inplane``) turns each image on to its canonical
@@ -46,14 +50,16 @@ from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 from pipeline import augment as aug
 from pipeline.shards import (binary_column, decode_png, decode_view, open_table, read_manifest,
                              verify_split)
-from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view
+from pipeline.shards import decode_depth_crop
+from sacpose.preprocess import canonical_turn_deg, fold_inplane, patch_surface_points, prepare_view
 
 
 class PairDataset(Dataset):
     """Pairs of one packed split (``data/shards/<split>``) as model inputs of side ``image_size``."""
 
     def __init__(self, split_dir: str | Path, image_size: int, augment: bool | None = None, seed: int = 0,
-                 inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False):
+                 inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False,
+                 points_grid: int = 0):
         self.split_dir = Path(split_dir)
         manifest = verify_split(self.split_dir) if verify else read_manifest(self.split_dir)
         self.split = manifest["split"]
@@ -61,6 +67,9 @@ class PairDataset(Dataset):
         self.augment = self.split == "train" if augment is None else bool(augment)
         self.seed, self.inplane_p, self.background_p = seed, inplane_p, background_p
         self.canonical = bool(canonical)
+        self.points_grid = int(points_grid)
+        if self.points_grid and self.image_size % self.points_grid:
+            raise ValueError(f"points_grid={points_grid} must divide image_size={image_size}")
         self.epoch = 0
         self.shards = [shard["views"] for shard in manifest["shards"]]
         self.backgrounds = manifest.get("backgrounds")
@@ -71,6 +80,7 @@ class PairDataset(Dataset):
         self.view_shard, self.view_row = views["shard"], views["row"]  # where a global view index lives
         self.view_x0, self.view_y0, self.view_size = views["x0"], views["y0"], views["image_size"]
         self.view_R, self.view_principal = views["R"], views["principal"]  # (V, 3, 3), (V, 2)
+        self.view_K, self.view_cam_pos = views["K"], views["cam_pos"]  # (V, 3, 3), (V, 3)
         self.view_outline, self.view_outline_start = views["outline"], views["outline_start"]  # (N, 2), (V + 1,)
         self._mapped: dict | None = None  # per-process state, see _process_state
         self._pid = None
@@ -90,7 +100,7 @@ class PairDataset(Dataset):
             columns = []
             for entry in self.shards:
                 table = open_table(self.split_dir, entry, "views")
-                columns.append(binary_column(table, "rgba") + (table,))  # keep the table: it owns the map
+                columns.append(binary_column(table, "rgba") + binary_column(table, "depth") + (table,))  # the table owns the map
             images = ()
             if self.backgrounds:
                 table = open_table(self.split_dir, self.backgrounds, "backgrounds")
@@ -100,9 +110,15 @@ class PairDataset(Dataset):
 
     def view_png(self, view: int) -> np.ndarray:
         """The stored PNG bytes of global view ``view`` (a uint8 view into the mapping)."""
-        offsets, data, _ = self._process_state()["columns"][self.view_shard[view]]
+        offsets, data = self._process_state()["columns"][self.view_shard[view]][:2]
         row = self.view_row[view]
         return data[offsets[row]:offsets[row + 1]]
+
+    def view_depth(self, view: int) -> np.ndarray | None:
+        """(h, w) float32 depth of global view ``view``'s stored crop, or None if none was packed."""
+        offsets, data = self._process_state()["columns"][self.view_shard[view]][2:4]
+        row = self.view_row[view]
+        return decode_depth_crop(data[offsets[row]:offsets[row + 1]])
 
     # --- samples -----------------------------------------------------------------------------
 
@@ -138,7 +154,7 @@ class PairDataset(Dataset):
         return tuple(_wrap_deg(self.canonical_turn(v) - p.theta_deg) for v, p in zip(views, perturbations))
 
     def _image(self, view: int, perturbation: aug.Perturbation
-               ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float]:
+               ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float, tuple | None]:
         rgba = decode_view(self.view_png(view))
         turn, extra = perturbation.theta_deg, 0.0
         if self.canonical:  # the perturbed image, then its canonical turn: in all, the stored view's
@@ -147,10 +163,20 @@ class PairDataset(Dataset):
         background = aug.make_background(perturbation.bg_kind, perturbation.bg_seed, self.image_size,
                                          self._process_state()["backgrounds"])
         outline = self.view_outline[self.view_outline_start[view]:self.view_outline_start[view + 1]]
-        image, mask, _ = prepare_view(rgba, self.image_size, int(self.view_size[view]), turn,
-                                      background, (self.view_x0[view], self.view_y0[view]),
-                                      tuple(self.view_principal[view]), outline, uint8=True)
-        return image, mask, fold_inplane(self.view_R[view], turn), extra
+        offset = (self.view_x0[view], self.view_y0[view])
+        image, mask, transform = prepare_view(rgba, self.image_size, int(self.view_size[view]), turn,
+                                              background, offset, tuple(self.view_principal[view]), outline,
+                                              uint8=True)
+        points = None
+        if self.points_grid:
+            depth = self.view_depth(view)
+            if depth is None:
+                points = (np.zeros((self.points_grid ** 2, 3), np.float32), np.zeros(self.points_grid ** 2, np.float32))
+            else:
+                points = patch_surface_points(depth, offset, self.view_K[view], self.view_R[view],
+                                              self.view_cam_pos[view], transform, turn, self.image_size,
+                                              self.points_grid)
+        return image, mask, fold_inplane(self.view_R[view], turn), extra, points
 
     def __getitem__(self, key) -> dict:
         epoch, index = key if isinstance(key, tuple) else (None, key)
@@ -158,9 +184,12 @@ class PairDataset(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(f"pair index {index} out of range for {len(self)} pairs of {self.split_dir}")
         p_query, p_ref = self.perturbations(index, epoch)
-        query, query_mask, R_query, query_turn = self._image(int(self.pairs["query"][index]), p_query)
-        ref, ref_mask, R_ref, ref_turn = self._image(int(self.pairs["ref"][index]), p_ref)
-        return {"query": query, "ref": ref, "query_mask": query_mask, "ref_mask": ref_mask,
+        query, query_mask, R_query, query_turn, query_points = self._image(int(self.pairs["query"][index]), p_query)
+        ref, ref_mask, R_ref, ref_turn, ref_points = self._image(int(self.pairs["ref"][index]), p_ref)
+        sample = {} if query_points is None else {
+            "query_points": torch.from_numpy(query_points[0]), "query_points_weight": torch.from_numpy(query_points[1]),
+            "ref_points": torch.from_numpy(ref_points[0]), "ref_points_weight": torch.from_numpy(ref_points[1])}
+        return sample | {"query": query, "ref": ref, "query_mask": query_mask, "ref_mask": ref_mask,
                 "dR": torch.from_numpy((R_ref @ R_query.T).astype(np.float32)),
                 "query_canonical_deg": query_turn, "ref_canonical_deg": ref_turn,
                 "pair_id": int(self.pairs["pair_id"][index]),
@@ -181,8 +210,8 @@ def _read_index(split_dir: Path, manifest: dict) -> tuple[dict[str, np.ndarray],
     A pair's ``query``/``ref`` become global view indices (shard offset added); ``object_id``
     and ``category`` are lists of str, everything else numpy arrays.
     """
-    views: dict[str, list] = {k: [] for k in ("x0", "y0", "image_size", "R", "principal", "shard", "row",
-                                              "outline_start", "outline")}
+    views: dict[str, list] = {k: [] for k in ("x0", "y0", "image_size", "R", "K", "cam_pos", "principal", "shard",
+                                              "row", "outline_start", "outline")}
     pairs: dict[str, list] = {k: [] for k in PAIR_COLUMNS}
     base = 0
     for s, shard in enumerate(manifest["shards"]):
@@ -191,7 +220,9 @@ def _read_index(split_dir: Path, manifest: dict) -> tuple[dict[str, np.ndarray],
             views[key].append(table.column(key).to_numpy().astype(np.float64 if key != "image_size" else np.int64))
         views["R"].append(np.asarray(table.column("R").combine_chunks().flatten()).reshape(-1, 3, 3))
         K = np.asarray(table.column("K").combine_chunks().flatten()).reshape(-1, 3, 3)
+        views["K"].append(K)
         views["principal"].append(K[:, :2, 2])  # (V, 2) cx, cy: centre of the in-plane turn
+        views["cam_pos"].append(np.asarray(table.column("cam_pos").combine_chunks().flatten()).reshape(-1, 3))
         outline = table.column("outline").combine_chunks()
         starts = np.asarray(outline.offsets)[:-1]
         views["outline_start"].append((starts - starts[:1]) // 2 + sum(map(len, views["outline"])))
@@ -205,7 +236,8 @@ def _read_index(split_dir: Path, manifest: dict) -> tuple[dict[str, np.ndarray],
         pairs["query"][-1] = pairs["query"][-1] + base
         pairs["ref"][-1] = pairs["ref"][-1] + base
         base += table.num_rows
-    empty = {"R": np.zeros((0, 3, 3)), "principal": np.zeros((0, 2)), "outline": np.zeros((0, 2))}
+    empty = {"R": np.zeros((0, 3, 3)), "K": np.zeros((0, 3, 3)), "cam_pos": np.zeros((0, 3)),
+             "principal": np.zeros((0, 2)), "outline": np.zeros((0, 2))}
     view_arrays = {k: np.concatenate(v) if v else empty.get(k, np.zeros(0, np.int64)) for k, v in views.items()}
     # outline of view i: outline[outline_start[i]:outline_start[i + 1]] (points, not coordinates)
     view_arrays["outline_start"] = np.append(view_arrays["outline_start"], len(view_arrays["outline"]))

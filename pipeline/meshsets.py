@@ -206,6 +206,7 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
                            f"available: {', '.join(sorted(procedural.CATEGORIES))}")
     rows = []
     jobs = [(c, i) for c in sorted(categories) for i in range(config.objects_per_category)]
+    jobs += [(family, i) for family in procedural.EXTRA_FAMILIES for i in range(config.assemblies)]
     for category, i in tqdm(jobs, desc="meshes", unit="obj", disable=None):
         object_id = f"{category}_{i:04d}"
         mesh = procedural.make_object(category, config.seed, object_id)

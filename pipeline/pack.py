@@ -28,13 +28,13 @@ from pipeline.config import to_mapping
 from pipeline.pairs import eval_perturbations, relative_rotation, select_pairs
 from pipeline.params import PackConfig
 from pipeline.shards import (BACKGROUNDS_SCHEMA, PAIRS_SCHEMA, PNG_COMPRESSION, SCHEMAS, SHARD_SCHEMA_VERSION,
-                             VIEWS_SCHEMA, encode_view, schema_fingerprint, sha256_file, write_manifest,
+                             VIEWS_SCHEMA, decode_view, encode_depth, encode_view, schema_fingerprint, sha256_file, write_manifest,
                              write_table)
 from pipeline.splits import SPLIT_NAMES, LeakageError, SplitError, read_split
 
 log = logging.getLogger("pipeline.pack")
 
-VIEW_COLUMNS = ("object_id", "category", "view", "image_size", "rgb_png", "mask_png", "R", "K", "cam_pos")
+VIEW_COLUMNS = ("object_id", "category", "view", "image_size", "rgb_png", "mask_png", "R", "K", "cam_pos", "depth_png")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 BACKGROUND_PX = 256  # user backgrounds are stored with their short side at most this
 
@@ -147,12 +147,12 @@ class _ShardBuffer:
         row_of = {}
         for i in np.unique(pairs):  # only views some pair uses
             row_of[int(i)] = len(self)
-            png, x0, y0, area, outline = encoded[i]
+            png, x0, y0, area, outline, depth = encoded[i]
             v = views[i]
             for key, value in (("object_id", object_id), ("category", category), ("view", v["view"]),
                                ("image_size", v["image_size"]), ("x0", x0), ("y0", y0), ("rgba", png),
                                ("R", v["R"]), ("K", v["K"]), ("cam_pos", v["cam_pos"]), ("mask_area", area),
-                               ("outline", outline)):
+                               ("outline", outline), ("depth", depth)):
                 self.views[key].append(value)
             self.bytes += len(png)
         R = np.array([v["R"] for v in views], dtype=np.float64).reshape(-1, 3, 3)
@@ -170,7 +170,12 @@ class _ShardBuffer:
 
 
 def _encode_object(views: list[dict[str, Any]], pool: ThreadPoolExecutor, codec: str) -> list[tuple]:
-    return list(pool.map(lambda v: encode_view(v["rgb_png"], v["mask_png"], codec), views))
+    def encode(view: dict[str, Any]) -> tuple:
+        rgba, x0, y0, area, outline = encode_view(view["rgb_png"], view["mask_png"], codec)
+        h, w = decode_view(rgba).shape[:2]
+        return rgba, x0, y0, area, outline, encode_depth(view["depth_png"], x0, y0, h, w)
+
+    return list(pool.map(encode, views))
 
 
 def pack_split(name: str, objects: Mapping[str, str], source: ViewSource, config: PackConfig,

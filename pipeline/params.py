@@ -31,6 +31,9 @@ class MeshesConfig:
     source: str = "procedural"
     seed: int = field(default=0, metadata={"min": 0})
     objects_per_category: int = field(default=20, metadata={"min": 1, "max": 100_000})
+    # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
+    # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
+    assemblies: int = field(default=0, metadata={"min": 0, "max": 1_000_000})
     # Procedural categories to build; empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
@@ -46,6 +49,8 @@ class SplitConfig:
     # Explicit held-out categories; when empty, `test_category_count` are drawn with the seed.
     test_categories: tuple[str, ...] = ()
     test_category_count: int = field(default=3, metadata={"min": 1})
+    # Categories that only ever train (never drawn or named as unseen), e.g. the procedural "assembly".
+    train_only_categories: tuple[str, ...] = ()
     val_fraction: float = field(default=0.1, metadata={"min": 0.0, "max": 0.9})
 
 

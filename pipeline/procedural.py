@@ -268,11 +268,47 @@ def build_desk_fan(rng: Rng) -> list[Part]:
     return parts
 
 
+def random_part(rng: Rng, slot: int) -> Part:
+    """One primitive of random kind, size and orientation, centred at the origin."""
+    kind = rng.integers(5)
+    a, b, c = rng.uniform(0.08, 0.5, size=3)
+    if kind == 0:
+        mesh = box([a, b, c * 0.6], [0, 0, 0])
+    elif kind == 1:
+        mesh = rod([0, 0, -a], [0, 0, a], b * 0.3)
+    elif kind == 2:
+        mesh = ball(a * 0.6, [0, 0, 0], scale=rng.uniform(0.5, 1.5, size=3))
+    elif kind == 3:
+        mesh = cone(a * 0.6, b + 0.1, [0, 0, -(b + 0.1) / 2])
+    else:
+        mesh = ring(a * 0.7, 0.02 + 0.05 * b, [0, 0, 0], arc=rng.uniform(np.pi, 2 * np.pi), facing=(1, 0, 0))
+    axis = rng.normal(size=3)
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), axis / np.linalg.norm(axis)))
+    return Part(mesh, slot)
+
+
+def build_assembly(rng: Rng) -> list[Part]:
+    """An open-ended family: 3 to 7 random primitives, each attached at a surface point of an earlier one.
+
+    Not a real category: training diversity of shape and part layout that no fixed family gives.
+    """
+    parts = [random_part(rng, 0)]
+    for i in range(1, int(rng.integers(3, 8))):
+        anchor = parts[int(rng.integers(len(parts)))].mesh
+        point = anchor.vertices[int(rng.integers(len(anchor.vertices)))]
+        part = random_part(rng, i)
+        part.mesh.apply_translation(point - part.mesh.vertices[int(rng.integers(len(part.mesh.vertices)))])
+        parts.append(part)
+    return parts
+
+
 CATEGORIES: dict[str, Callable[[Rng], list[Part]]] = {
     "airplane": build_airplane, "bench": build_bench, "car": build_car, "chair": build_chair,
     "desk_fan": build_desk_fan, "guitar": build_guitar, "hammer": build_hammer, "lamp": build_lamp,
     "mug": build_mug, "shelf": build_shelf, "table": build_table, "teapot": build_teapot,
 }
+# Families that are not object categories: built only when ``meshes.assemblies`` asks for them.
+EXTRA_FAMILIES: dict[str, Callable[[Rng], list[Part]]] = {"assembly": build_assembly}
 
 
 # --- appearance ----------------------------------------------------------------------------
@@ -304,7 +340,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def make_object(category: str, seed: int, object_id: str) -> trimesh.Trimesh:
     """Build, normalise (bbox centre at the origin, longest side 1) and colour one object."""
     rng = object_rng(seed, object_id)
-    parts = CATEGORIES[category](rng)
+    parts = {**CATEGORIES, **EXTRA_FAMILIES}[category](rng)
     lo = np.min([p.mesh.bounds[0] for p in parts], axis=0)
     hi = np.max([p.mesh.bounds[1] for p in parts], axis=0)
     centre, scale = (lo + hi) / 2, 1.0 / float(np.max(hi - lo))

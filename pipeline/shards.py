@@ -44,12 +44,14 @@ import pyarrow as pa
 from pipeline.files import atomic_path, sha256_file, write_atomic
 from sacpose.preprocess import mask_outline
 
-SHARD_SCHEMA_VERSION = 2  # 2: view crops as "rgba" in either codec (1 had PNG-only "rgba_png")
+SHARD_SCHEMA_VERSION = 3  # 3: optional "depth" crops; 2: view crops as "rgba" in either codec (1 had PNG-only "rgba_png")
 PNG_COMPRESSION = 3  # zlib level: decode speed is the same for 1..9, level 3 is ~3% smaller than 1
 # View crop codecs (pack.image_codec). lz4: b"RGBA", uint32 height, width (little-endian), then the
 # LZ4 frame of the raw RGBA bytes. On the default crops it is 1.6x the size of PNG and decodes 9x
 # faster (0.021 vs 0.184 ms a view); png: an RGBA PNG, the smallest.
 LZ4_MAGIC = b"RGBA"
+DEPTH_MAGIC = b"DPTH"  # an LZ4 frame of a uint16 depth crop
+DEPTH_SCALE = 1000.0  # depth units per world unit (object longest side = 1 -> millimetres), as the render stores it
 _LZ4 = pa.Codec("lz4")
 
 VIEWS_SCHEMA = pa.schema([
@@ -65,6 +67,7 @@ VIEWS_SCHEMA = pa.schema([
     ("cam_pos", pa.list_(pa.float64(), 3)),
     ("mask_area", pa.int32()),
     ("outline", pa.list_(pa.int32())),   # convex hull of the mask's pixel corners, u0 v0 u1 v1 ... (render px)
+    ("depth", pa.binary()),              # camera-frame z of the same box, uint16 mm in an LZ4 frame; empty if not rendered
 ], metadata={"sacpose.table": "views", "sacpose.schema_version": str(SHARD_SCHEMA_VERSION)})
 
 PAIRS_SCHEMA = pa.schema([
@@ -145,6 +148,30 @@ def encode_view(rgb_png: bytes, mask_png: bytes, codec: str = "lz4") -> tuple[by
     rgba = np.dstack([cv2.cvtColor(bgr[y:y + h, x:x + w], cv2.COLOR_BGR2RGB), alpha[y:y + h, x:x + w]])
     outline = mask_outline(alpha[y:y + h, x:x + w], (x, y))  # integer pixel corners
     return encode_rgba(rgba, codec), x, y, int(mask.sum()), outline.round().astype(np.int64).reshape(-1).tolist()
+
+
+def encode_depth(depth_png: bytes | None, x0: int, y0: int, h: int, w: int) -> bytes:
+    """A render's 16-bit depth PNG cropped to the view's box (h, w at x0, y0), LZ4-framed; b"" for no depth."""
+    if not depth_png:
+        return b""
+    depth = decode_png(depth_png, cv2.IMREAD_UNCHANGED)
+    if depth.dtype != np.uint16 or depth.ndim != 2:
+        raise ValueError(f"depth PNG must be 16-bit single-channel, got {depth.dtype} {depth.shape}")
+    crop = np.ascontiguousarray(depth[y0:y0 + h, x0:x0 + w])
+    header = DEPTH_MAGIC + np.array([crop.shape[0], crop.shape[1]], dtype="<u4").tobytes()
+    return header + _LZ4.compress(crop.tobytes(), asbytes=True)
+
+
+def decode_depth_crop(data) -> np.ndarray | None:
+    """(h, w) float32 camera-frame depth in world units (0 = background) of a stored ``depth``, or None if empty."""
+    if len(data) == 0:
+        return None
+    head = bytes(data[:12])
+    if head[:4] != DEPTH_MAGIC:
+        raise ValueError("stored depth is not an LZ4 uint16 crop")
+    h, w = (int(v) for v in np.frombuffer(head[4:12], dtype="<u4"))
+    raw = _LZ4.decompress(data[12:], decompressed_size=h * w * 2, asbytes=True)
+    return np.frombuffer(raw, dtype=np.uint16).reshape(h, w).astype(np.float32) / DEPTH_SCALE
 
 
 def decode_view(data) -> np.ndarray:

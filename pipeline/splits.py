@@ -55,7 +55,16 @@ def _objects_by_category(rows: Iterable[Mapping[str, Any]]) -> dict[str, list[st
 
 
 def choose_test_categories(categories: list[str], config: SplitConfig) -> list[str]:
-    """The held-out categories: the explicit list, or ``test_category_count`` drawn with the seed."""
+    """The held-out categories: the explicit list, or ``test_category_count`` drawn with the seed.
+
+    ``train_only_categories`` are never held out; the draw is over the others, so adding a
+    train-only family to a mesh set does not change which categories are unseen.
+    """
+    clash = sorted(set(config.test_categories) & set(config.train_only_categories))
+    if clash:
+        raise SplitError(f"split.test_categories: {', '.join(clash)} also in split.train_only_categories")
+    all_categories = categories
+    categories = [c for c in categories if c not in set(config.train_only_categories)]
     if config.test_categories:
         unknown = sorted(set(config.test_categories) - set(categories))
         if unknown:
@@ -68,9 +77,9 @@ def choose_test_categories(categories: list[str], config: SplitConfig) -> list[s
                              f"category: the mesh set has {len(categories)} ({', '.join(categories)})")
         rng = np.random.default_rng([config.seed, stable_int("split/test-categories")])
         chosen = sorted(rng.choice(categories, size=config.test_category_count, replace=False).tolist())
-    if len(chosen) >= len(categories):
-        raise SplitError(f"split.test_categories: holding out all {len(categories)} categories leaves "
-                         f"nothing to train on; available categories: {', '.join(categories)}")
+    if len(chosen) >= len(all_categories):
+        raise SplitError(f"split.test_categories: holding out all {len(all_categories)} categories leaves "
+                         f"nothing to train on; available categories: {', '.join(all_categories)}")
     return chosen
 
 

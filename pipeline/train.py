@@ -75,7 +75,8 @@ def run(params: Params) -> SACPose:
     seed_everything(cfg.seed, cfg.deterministic)
     train_loader = make_loader(SHARDS / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
                                seed=cfg.seed, rank=rank, world_size=world, inplane_p=cfg.augment_inplane_p,
-                               background_p=cfg.augment_background_p, canonical=params.model.canonical_inplane)
+                               background_p=cfg.augment_background_p, canonical=params.model.canonical_inplane,
+                               points_grid=params.model.grid_size if params.loss.geometry_weight > 0 else 0)
     val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
                              rank=0, world_size=1, canonical=params.model.canonical_inplane) if (SHARDS / "val" / "manifest.json").is_file() else None
     model = build_model(params)

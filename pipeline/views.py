@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from pipeline.files import sha256_file, write_atomic
 from pipeline.procedural import stable_int
+from pipeline.shards import DEPTH_SCALE
 from render import RenderConfig, make_renderer, sample_cameras, sample_lighting
 from render.camera import Camera
 
@@ -53,7 +54,6 @@ VIEW_SCHEMA = pa.schema([
 ])
 SHARD_GLOB = "views-*.arrow"
 REJECTS_DIR = "rejects"
-DEPTH_SCALE = 1000.0  # depth PNG units per world unit (object longest side = 1 -> millimetres)
 
 
 # --- tasks ---------------------------------------------------------------------------------

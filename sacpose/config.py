@@ -67,6 +67,9 @@ class ModelConfig:
         "correspondence",
         help="3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature")
     confidence: bool = _f(True, help="predict per-keypoint confidence c (False: c = 1, ablation)")
+    points: Literal["ray", "object"] = _f(
+        "ray", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
+                    "object = object-centred points regressed in each camera's axes (supervised by rendered depth)")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
 
     def __post_init__(self):
@@ -107,6 +110,8 @@ class LossConfig:
     rec_perceptual_weight: float = _f(1.0, 0.0, 1e3, "lambda_2: VGG19 perceptual term inside L_rec")
     vgg_weights: Optional[str] = _f(
         None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
+    geometry_weight: float = _f(
+        0.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object); 0 = off")
 
 
 # Named presets: the fields each one changes from ModelConfig's defaults.

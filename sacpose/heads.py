@@ -1,12 +1,16 @@
 """Heads from refined query-keypoint features to the relative rotation (paper sec. 3.4-3.5).
 
-correspondence (paper):
+correspondence (paper, ``model.points=ray``):
   pseudo-depth d = 3 + tanh(MLP_depth(f)) in (2, 4);
   query-frame point x^Q = normalise([x, y, d]) with x = 2u - 1 (right), y = 2v - 1 (down): the
     OpenCV camera axes (x right, y down, z forward), so x^Q lives in query-camera coordinates
     and the ground truth reference-frame point is dR_gt @ x^Q with dR_gt = R_ref @ R_query^T;
   reference-frame point and confidence: [x^R, logit c] = MLP_ref([f, PE(x^Q)]), c = sigmoid;
   dR = wSVD(x^Q -> x^R, weights c).
+  ``model.points=object``: x^Q = MLP_q(f) is regressed directly as the keypoint's surface point about
+  the object's centre in query-camera axes (supervised by the rendered depth, L_geo), so the points
+  spread in 3D instead of lying in a narrow cone of rays, and wSVD about the origin is the exact
+  model of two cameras turning about the object.
 dense (ablation 'Dense Reg.'): every keypoint regresses a 6D rotation; dR = GS(mean of the 6D).
 global (ablation 'Global Reg.'): one 6D rotation from the mean-pooled keypoint features.
 Every head maps (features (B, K, C), uv (B, K, 2)) to a dict with at least "dR" (B, 3, 3).
@@ -52,12 +56,20 @@ class CorrespondenceHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence = cfg.pe_freqs, cfg.confidence
-        self.depth = Mlp(C, C, 1)  # MLP_depth
+        self.object_points = cfg.points == "object"
+        if self.object_points:
+            self.query_point = Mlp(C, C, 3)  # x^Q regressed: object-centred, query-camera axes
+        else:
+            self.depth = Mlp(C, C, 1)  # MLP_depth
         self.ref = Mlp(C + 3 + 6 * cfg.pe_freqs, C, 4 if cfg.confidence else 3)  # MLP_ref
 
     def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
-        depth = DEPTH_CENTER + DEPTH_HALF_RANGE * torch.tanh(self.depth(feats)[..., 0])  # (B, K)
-        x_q = lift_to_query_frame(uv, depth)  # (B, K, 3) query frame
+        if self.object_points:
+            x_q = self.query_point(feats)  # (B, K, 3) query frame, about the object's centre
+            depth = x_q[..., 2]
+        else:
+            depth = DEPTH_CENTER + DEPTH_HALF_RANGE * torch.tanh(self.depth(feats)[..., 0])  # (B, K)
+            x_q = lift_to_query_frame(uv, depth)  # (B, K, 3) query frame
         out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
         x_r = out[..., :3]  # (B, K, 3) reference frame
         conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)

@@ -10,7 +10,8 @@ random (ablation): N_kpt uniformly random points, features bilinearly sampled fr
   points every training forward (torch's global RNG, seeded by the trainer); in eval mode a
   fixed generator (seed 0) so predictions are deterministic.
 
-All extractors map (F' (B, N, C), patch centres (N, 2)) to a `Keypoints` tuple.
+All extractors map (F' (B, N, C), patch centres (N, 2), patch mask M (B, N) in [0, 1]) to a
+`Keypoints` tuple.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import torch.nn.functional as F
 
 from .attention import Attention, CrossAttention, Mlp, layer_norm
 from .config import ModelConfig
+
+MASK_FLOOR = 1e-6  # log-mask floor: a zeroed patch gets e^-13.8 of a full patch's weight
 
 
 class Keypoints(NamedTuple):
@@ -61,7 +64,7 @@ class LearnedKeypoints(nn.Module):
                                      for _ in range(cfg.keypoint_depth)])
         self.norm = layer_norm(cfg.embed_dim)
 
-    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor) -> Keypoints:
+    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor, patch_mask: torch.Tensor) -> Keypoints:
         B = feats.shape[0]
         # repeat, not expand: no views of parameters as module inputs (FlopCounterMode's tracker needs that)
         q, pos = self.queries.repeat(B, 1, 1), self.query_pos.repeat(B, 1, 1)  # (B, K, C) each
@@ -69,13 +72,14 @@ class LearnedKeypoints(nn.Module):
             q = blk(q, pos, feats)
         q = self.norm(q)  # image-specific detectors Q~
         sim = F.normalize(q, dim=-1) @ F.normalize(feats, dim=-1).mT  # (B, K, N) cosine similarity
-        heatmap = torch.softmax(sim / self.tau, dim=-1)  # (B, K, N)
+        steer = torch.log(patch_mask.clamp_min(MASK_FLOOR))[:, None, :]  # (B, 1, N)
+        heatmap = torch.softmax(sim / self.tau + steer, dim=-1)  # (B, K, N)
         uv = heatmap @ grid_uv  # (B, K, 2) soft-argmax
         return Keypoints(uv, heatmap @ feats, heatmap)  # features (B, K, C)
 
 
 class DenseKeypoints(nn.Module):
-    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor) -> Keypoints:
+    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor, patch_mask: torch.Tensor) -> Keypoints:
         uv = grid_uv.expand(feats.shape[0], -1, -1)  # (B, N, 2)
         return Keypoints(uv, feats, None)
 
@@ -94,7 +98,7 @@ class RandomKeypoints(nn.Module):
         super().__init__()
         self.n_kpt, self.grid = cfg.n_kpt, cfg.grid_size
 
-    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor) -> Keypoints:
+    def forward(self, feats: torch.Tensor, grid_uv: torch.Tensor, patch_mask: torch.Tensor) -> Keypoints:
         B = feats.shape[0]
         gen = None if self.training else torch.Generator().manual_seed(0)
         uv = torch.rand(B, self.n_kpt, 2, generator=gen).to(feats)  # (B, K, 2)

@@ -1,12 +1,15 @@
 """Training losses (paper eq. 5, 8, 12-13, 17-18; weights from LossConfig).
 
 L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + pts_weight L_pts
+    + geometry_weight L_geo
 - L_pts = mean_i(c_i e_i - alpha log c_i), e_i = 1/2 (||x^R - sg(t)||^2 + ||sg(x^R) - t||^2),
   t = dR_gt x^Q: the first term trains the reference point, the second the query point (depth).
 - L_rot = ||6D(dR) - 6D(dR_gt)||_1 (sum over the 6 numbers, mean over the batch).
 - L_mask = BCE(M_q, M_q^gt) + BCE(M_r, M_r^gt) (per-pixel BCE on logits, mean per image side).
 - L_rec(image) = rec_pixel_weight * masked MSE + rec_perceptual_weight * VGG19 distance of the
   masked images (the foreground is what is reconstructed).
+- L_geo (not in the paper; model.points=object): x^Q and x^R against the surface points the
+  renderer's depth gives for free (``geometry_loss``).
 With symmetric training every direction-wise tensor is stacked [query-as-query; ref-as-query]
 and L_rot, L_pts are means over both directions.
 """
@@ -30,6 +33,18 @@ def points_loss(points_ref: torch.Tensor, points_query: torch.Tensor, dR_gt: tor
     e = 0.5 * ((points_ref - target.detach()).square().sum(-1)
                + (points_ref.detach() - target).square().sum(-1))  # (B, K)
     return (conf * e - alpha * torch.log(conf.clamp_min(1e-12))).mean()
+
+
+def geometry_loss(points_query: torch.Tensor, points_ref: torch.Tensor, target_query: torch.Tensor,
+                  weight: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
+    """L_geo: x^Q against the rendered surface point t^Q, x^R against dR_gt t^Q (mean squared distance).
+
+    points, targets (D, K, 3) in each direction's query-camera axes about the object's centre,
+    weight (D, K) >= 0 (keypoints on the background weigh 0), dR_gt (D, 3, 3).
+    """
+    target_ref = target_query @ dR_gt.mT  # (D, K, 3) the same surface points in reference axes
+    e = (points_query - target_query).square().sum(-1) + (points_ref - target_ref).square().sum(-1)  # (D, K)
+    return (weight * e).sum() / weight.sum().clamp_min(1e-6)
 
 
 def rotation_loss(dR: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
@@ -57,14 +72,22 @@ def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Te
     return loss
 
 
+def keypoint_targets(patch_values: torch.Tensor, heatmap: Optional[torch.Tensor]) -> torch.Tensor:
+    """Per-patch values (D, N, ...) at the keypoints: heatmap-weighted (learned, (D, K, N)) or as is (dense)."""
+    if heatmap is None:
+        return patch_values
+    return torch.einsum("dkn,dn...->dk...", heatmap, patch_values)
+
+
 def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.Tensor,
-               dR_gt: torch.Tensor, cfg: LossConfig, perceptual: Optional[nn.Module] = None
-               ) -> dict[str, torch.Tensor]:
+               dR_gt: torch.Tensor, cfg: LossConfig, perceptual: Optional[nn.Module] = None,
+               surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> dict[str, torch.Tensor]:
     """Every loss term of a symmetric forward.
 
     out: SACPose outputs with image-side tensors stacked (2B, ...) [query; ref] and direction-wise
     tensors stacked (2B, ...) [query-as-query; ref-as-query]; images (2B, 3, S, S), masks
-    (2B, 1, S, S), dR_gt (2B, 3, 3) = [R_ref R_q^T; R_q R_ref^T].
+    (2B, 1, S, S), dR_gt (2B, 3, 3) = [R_ref R_q^T; R_q R_ref^T]; surface = (per-patch surface points
+    (2B, N, 3), weights (2B, N)) of [query; ref] for L_geo (None: no L_geo).
     Returns the weighted total "loss", the unweighted terms and "rot_error_deg" (no grad,
     query-as-query direction).
     """
@@ -79,8 +102,15 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     pts = zero
     if "points_ref" in out:
         pts = points_loss(out["points_ref"], out["points_query"], dR_gt, out["confidence"], cfg.alpha)
-    loss = cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
+    geo = zero
+    if surface is not None and cfg.geometry_weight > 0:
+        heatmap = out.get("heatmap")
+        target = keypoint_targets(surface[0], heatmap)  # (2B, K, 3)
+        weight = keypoint_targets(surface[1], heatmap)  # (2B, K)
+        geo = geometry_loss(out["points_query"], out["points_ref"], target, weight, dR_gt)
+    loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
+            + cfg.geometry_weight * geo)
     with torch.no_grad():
         err = angular_error_deg(out["dR"][:B], dR_gt[:B]).mean()
     return {"loss": loss, "rec": rec.detach(), "mask": mask.detach(), "rot": rot.detach(),
-            "pts": pts.detach(), "rot_error_deg": err}
+            "pts": pts.detach(), "geo": geo.detach(), "rot_error_deg": err}

@@ -37,6 +37,11 @@ class SACPose(nn.Module):
     def __init__(self, cfg: ModelConfig = ModelConfig(), loss: LossConfig = LossConfig()):
         super().__init__()
         self.cfg, self.loss_cfg = cfg, loss
+        if loss.geometry_weight > 0 and (cfg.points != "object" or cfg.regression != "correspondence"
+                                         or cfg.keypoints == "random"):
+            raise ValueError("loss.geometry_weight > 0 needs model.points=object, model.regression=correspondence "
+                             f"and learned or dense keypoints (got points={cfg.points}, regression={cfg.regression}, "
+                             f"keypoints={cfg.keypoints})")
         self.backbone = ViTBackbone(cfg)
         self.interaction = FeatureInteraction(cfg)
         self.mask_head = MaskHead(cfg)
@@ -68,7 +73,7 @@ class SACPose(nn.Module):
         x = self.interaction(x, pos)  # (2B, N, C)
         mask_logits, patch_mask = self.mask_head(x, pos)  # (2B, 1, S, S), (2B, N, 1)
         x = x * patch_mask  # F' = F^(L) (.) M, each image with its own mask
-        kp = self.keypoints(x, self.grid_uv)  # uv (2B, K, 2), features (2B, K, C)
+        kp = self.keypoints(x, self.grid_uv, patch_mask[..., 0])  # uv (2B, K, 2), features (2B, K, C)
         out = {"mask_logits": mask_logits, "keypoints": kp.uv}
         if kp.heatmap is not None:
             out["heatmap"] = kp.heatmap
@@ -90,12 +95,22 @@ class SACPose(nn.Module):
         """Symmetric training step: both images act as query. Returns "loss" and logged terms.
 
         batch: query, ref (B, 3, S, S) in [0, 1] or uint8; query_mask, ref_mask (B, 1, S, S) in {0, 1};
-        dR (B, 3, 3) = R_ref @ R_query^T.
+        dR (B, 3, 3) = R_ref @ R_query^T; optional query_points, ref_points (B, N, 3) and their
+        weights (B, N) per patch (loader ``points_grid``) for L_geo.
         """
         images = image_to_float(torch.cat([batch["query"], batch["ref"]], dim=0))  # (2B, 3, S, S)
         B = batch["query"].shape[0]
         out = self(images[:B], images[B:], symmetric=True)
         masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
-        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual)
+        surface = None
+        if "query_points" in batch:
+            surface = (torch.cat([batch["query_points"], batch["ref_points"]], dim=0).to(images),
+                       torch.cat([batch["query_points_weight"], batch["ref_points_weight"]], dim=0).to(images))
+        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual, surface)
+
+    @property
+    def needs_surface_points(self) -> bool:
+        """Whether training batches must carry per-patch surface points (loader ``points_grid``)."""
+        return self.loss_cfg.geometry_weight > 0
 

@@ -55,9 +55,15 @@ def _hit_ellipsoid(origin, dirs, axes, centre=np.zeros(3)):
     return np.where((disc >= 0) & (s > 0), s, np.inf)
 
 
+def body_axes(object_id: str) -> np.ndarray:
+    """Semi-axes (3,) of the object's ellipsoid (the first draw of its generator)."""
+    return np.random.default_rng(object_seed(object_id)).uniform([0.25, 0.15, 0.3], [0.5, 0.35, 0.45])
+
+
 def render(object_id: str, R: np.ndarray, position: np.ndarray, size: int,
-           marker: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb (size, size, 3) uint8 over black, mask (size, size) bool) of one object from one camera."""
+           marker: bool = True, depth: bool = False):
+    """(rgb (size, size, 3) uint8 over black, mask (size, size) bool) of one object from one camera,
+    plus the camera-frame depth (size, size) float (0 = background) with ``depth=True``."""
     rng = np.random.default_rng(object_seed(object_id))
     axes = rng.uniform([0.25, 0.15, 0.3], [0.5, 0.35, 0.45])
     colour_a, colour_b = rng.uniform(0.3, 1.0, 3), rng.uniform(0.1, 0.6, 3)
@@ -82,6 +88,9 @@ def render(object_id: str, R: np.ndarray, position: np.ndarray, size: int,
     colour = np.where(stripes, colour_a, colour_b) * (0.75 + 0.25 * (points[:, 2:3] / axes[2]))
     colour = np.where((s_marker < s_body)[:, None], np.array([1.0, 1.0, 1.0]), colour * shade[:, None])
     rgb = np.where(hit[:, None], np.clip(colour, 0, 1) * 255, 0).round().astype(np.uint8)
+    if depth:
+        z = np.where(hit, (points - position) @ R[2], 0.0)  # camera-frame z of the hit
+        return rgb.reshape(size, size, 3), hit.reshape(size, size), z.reshape(size, size)
     return rgb.reshape(size, size, 3), hit.reshape(size, size)
 
 
@@ -104,31 +113,34 @@ def _png(image: np.ndarray) -> bytes:
 
 
 def view_rows(object_id: str, category: str, n_views: int, size: int, seed: int = 0,
-              empty_views: tuple[int, ...] = ()) -> list[dict]:
-    """The view records of one object (the render stage's schema); ``empty_views`` see nothing."""
+              empty_views: tuple[int, ...] = (), depth: bool = False) -> list[dict]:
+    """The view records of one object (the render stage's schema); ``empty_views`` see nothing;
+    ``depth=True`` stores the depth PNG (millimetres) as the render stage does with render.save_depth."""
     rows = []
     for view, (R, position) in enumerate(cameras(object_id, n_views, seed)):
+        z = np.zeros((size, size))
         if view in empty_views:
             rgb, mask = np.zeros((size, size, 3), np.uint8), np.zeros((size, size), bool)
         else:
-            rgb, mask = render(object_id, R, position, size)
+            rgb, mask, z = render(object_id, R, position, size, depth=True)
+        depth_png = _png(np.clip(np.round(z * 1000.0), 0, 65535).astype(np.uint16)) if depth else None
         rows.append({"object_id": object_id, "category": category, "view": view, "image_size": size,
                      "rgb_png": _png(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)),
                      "mask_png": _png(mask.astype(np.uint8) * 255),
                      "R": R.reshape(-1).tolist(), "cam_pos": position.tolist(),
-                     "K": intrinsics(size).reshape(-1).tolist(), "mask_area": int(mask.sum()), "depth_png": None})
+                     "K": intrinsics(size).reshape(-1).tolist(), "mask_area": int(mask.sum()), "depth_png": depth_png})
     return rows
 
 
 def write_views(views_dir: Path, objects: dict[str, str], n_views: int = 6, size: int = 64, seed: int = 0,
-                per_file: int = 8, empty: dict[str, tuple[int, ...]] | None = None) -> Path:
+                per_file: int = 8, empty: dict[str, tuple[int, ...]] | None = None, depth: bool = False) -> Path:
     """Write the views of ``objects`` (id -> category) as render-stage shards; returns ``views_dir``."""
     views_dir.mkdir(parents=True, exist_ok=True)
     ids = sorted(objects)
     shards = []
     for part, start in enumerate(range(0, len(ids), per_file)):
         rows = [r for i in ids[start:start + per_file]
-                for r in view_rows(i, objects[i], n_views, size, seed, (empty or {}).get(i, ()))]
+                for r in view_rows(i, objects[i], n_views, size, seed, (empty or {}).get(i, ()), depth)]
         table = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
         path = views_dir / f"views-part{part:05d}.arrow"
         with pa.OSFile(str(path), "wb") as sink:
@@ -155,7 +167,7 @@ TEST_CATEGORIES = ("gamma",)
 
 
 def build_packed(root: Path, pack_config=None, n_views: int = 8, size: int = 64,
-                 empty: dict[str, tuple[int, ...]] | None = None) -> dict[str, Path]:
+                 empty: dict[str, tuple[int, ...]] | None = None, depth: bool = False) -> dict[str, Path]:
     """Views of OBJECTS, their split (gamma unseen) and shards under ``root``; the paths."""
     from pipeline.pack import pack
     from pipeline.params import PackConfig, SplitConfig
@@ -166,7 +178,7 @@ def build_packed(root: Path, pack_config=None, n_views: int = 8, size: int = 64,
     write_split(make_split(rows, SplitConfig(test_categories=TEST_CATEGORIES, val_fraction=0.34)),
                 root / "split.json")
     if not (root / "views").exists():
-        write_views(root / "views", OBJECTS, n_views=n_views, size=size, empty=empty)
+        write_views(root / "views", OBJECTS, n_views=n_views, size=size, empty=empty, depth=depth)
     config = pack_config or PackConfig(train_pairs_per_object=10, eval_pairs_per_object=8)
     pack(root / "views", root / "split.json", config, root / "shards")
     return {"root": root, "views": root / "views", "split": root / "split.json", "shards": root / "shards"}

@@ -1,0 +1,123 @@
+"""A training probe: train params.yaml (plus overrides) for a number of steps and log a learning curve.
+
+    python scripts/probe.py --name objpts --steps 1500 --eval-every 300 -S model.points=object -S loss.geometry_weight=1
+
+Every ``--eval-every`` steps it scores a fixed subset of the training pairs (no augmentation,
+the model in eval mode), the validation pairs (seen categories, other objects) and the test
+pairs (unseen categories): mean angular error and Acc@30. Writes ``probes/<name>.json``; the
+runs behind ``docs/probes.md`` come from here. Same data, seed and schedule for every probe,
+so curves over the same steps compare like for like.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import torch
+import yaml
+
+from pipeline.loader import make_loader
+from pipeline.params import load_params
+from sacpose.metrics import summarise_errors
+from sacpose.model import SACPose
+from sacpose.training import make_optimizer, make_schedule, rotation_errors, seed_everything, to_device
+
+
+def parse_value(text: str):
+    return yaml.safe_load(text)
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    for item in overrides:
+        key, value = item.split("=", 1)
+        node = raw
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node[part]
+        if leaf not in node:
+            raise SystemExit(f"unknown params key {key}")
+        node[leaf] = parse_value(value)
+    return raw
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--name", required=True)
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--eval-every", type=int, default=300)
+    parser.add_argument("--train-subset", type=int, default=256, help="training pairs scored per evaluation")
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("-S", "--set", action="append", default=[], help="params override key=value")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    raw = apply_overrides(yaml.safe_load(Path("params.yaml").read_text()), args.set)
+    tmp = Path(f"/tmp/probe-{args.name}.yaml")
+    tmp.write_text(yaml.safe_dump(raw))
+    params = load_params(tmp)
+    cfg, mcfg = params.train, params.model
+    seed_everything(cfg.seed, cfg.deterministic)
+    points_grid = mcfg.grid_size if params.loss.geometry_weight > 0 else 0
+    train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed,
+                               inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
+                               canonical=mcfg.canonical_inplane, points_grid=points_grid)
+    subset = torch.utils.data.Subset(
+        make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed, augment=False,
+                    canonical=mcfg.canonical_inplane).dataset,
+        list(range(0, len(train_loader.dataset), max(1, len(train_loader.dataset) // args.train_subset))))
+    fixed = {"train": torch.utils.data.DataLoader(subset, batch_size=64),
+             "val": make_loader(args.shards / "val", mcfg.image_size, 64, canonical=mcfg.canonical_inplane),
+             "test": make_loader(args.shards / "test", mcfg.image_size, 64, canonical=mcfg.canonical_inplane)}
+    torch.manual_seed(cfg.seed)
+    model = SACPose(mcfg, params.loss)
+    optimizer = make_optimizer(model, cfg)
+    # the schedule of a run of exactly --steps steps
+    steps_per_epoch = len(train_loader)
+    epochs = -(-args.steps // steps_per_epoch)
+    from dataclasses import replace
+    schedule = make_schedule(optimizer, replace(cfg, epochs=epochs, max_steps=args.steps), steps_per_epoch)
+    curve, step, start = [], 0, time.perf_counter()
+
+    def evaluate():
+        row = {"step": step, "seconds": round(time.perf_counter() - start, 1)}
+        for name, loader in fixed.items():
+            s = summarise_errors(rotation_errors(model, loader, torch.device("cpu"))["error_deg"])
+            row[f"{name}_mae"], row[f"{name}_acc30"], row[f"{name}_acc15"] = s["mae_deg"], s["acc30"], s["acc15"]
+        curve.append(row)
+        logging.info("%s", row)
+
+    evaluate()
+    epoch = 0
+    while step < args.steps:
+        train_loader.sampler.set_epoch(epoch)
+        train_loader.dataset.set_epoch(epoch)
+        model.train()
+        for batch in train_loader:
+            losses = model.compute_losses(to_device(batch, torch.device("cpu")))
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            schedule.step()
+            step += 1
+            if step % 50 == 0:
+                logging.info("step %d %s", step, {k: round(float(v), 3) for k, v in losses.items()})
+            if step % args.eval_every == 0 or step == args.steps:
+                evaluate()
+            if step >= args.steps:
+                break
+        epoch += 1
+    out = Path("probes") / f"{args.name}.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps, "curve": curve}, indent=1))
+    print(json.dumps(curve[-1]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
