@@ -78,7 +78,8 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
-  points: object  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth
+  points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
+  match_tau: 0.05  # temperature of the cosine match logits (points=match)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
@@ -91,7 +92,9 @@ loss:
   rec_pixel_weight: 5.0  # lambda_1: masked pixel MSE inside L_rec
   rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
   vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
-  geometry_weight: 1.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object and render.save_depth); 0 = off
+  geometry_weight: 1.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
+  match_weight: 1.0  # L_match: cross-entropy of the match logits against the rendered correspondences (points=match)
+  match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
 
 train:
   seed: 0

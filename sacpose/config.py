@@ -67,9 +67,11 @@ class ModelConfig:
         "correspondence",
         help="3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature")
     confidence: bool = _f(True, help="predict per-keypoint confidence c (False: c = 1, ablation)")
-    points: Literal["ray", "object"] = _f(
+    points: Literal["ray", "object", "match"] = _f(
         "ray", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
-                    "object = object-centred points regressed in each camera's axes (supervised by rendered depth)")
+                    "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "
+                    "match = x^R a soft match among the reference keypoints' own object-centred points")
+    match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
 
     def __post_init__(self):
@@ -111,7 +113,9 @@ class LossConfig:
     vgg_weights: Optional[str] = _f(
         None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
     geometry_weight: float = _f(
-        0.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object); 0 = off")
+        0.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
+    match_weight: float = _f(0.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
+    match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
 
 
 # Named presets: the fields each one changes from ModelConfig's defaults.

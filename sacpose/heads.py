@@ -63,7 +63,7 @@ class CorrespondenceHead(nn.Module):
             self.depth = Mlp(C, C, 1)  # MLP_depth
         self.ref = Mlp(C + 3 + 6 * cfg.pe_freqs, C, 4 if cfg.confidence else 3)  # MLP_ref
 
-    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor, *unused) -> dict[str, torch.Tensor]:
         if self.object_points:
             x_q = self.query_point(feats)  # (B, K, 3) query frame, about the object's centre
             depth = x_q[..., 2]
@@ -82,7 +82,7 @@ class DenseRegressionHead(nn.Module):
         super().__init__()
         self.mlp = _start_at(Mlp(cfg.embed_dim, cfg.embed_dim, 6), IDENTITY_6D)
 
-    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor, *unused) -> dict[str, torch.Tensor]:
         d6 = self.mlp(feats)  # (B, K, 6) one rotation per keypoint
         return {"dR": rotation_6d_to_matrix(d6.mean(dim=1))}  # (B, 3, 3)
 
@@ -92,10 +92,53 @@ class GlobalRegressionHead(nn.Module):
         super().__init__()
         self.mlp = _start_at(Mlp(cfg.embed_dim, cfg.embed_dim, 6), IDENTITY_6D)
 
-    def forward(self, feats: torch.Tensor, uv: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor, *unused) -> dict[str, torch.Tensor]:
         return {"dR": rotation_6d_to_matrix(self.mlp(feats.mean(dim=1)))}  # (B, 3, 3)
 
 
+class MatchingHead(nn.Module):
+    """``model.points=match``: x^R as a soft match among the reference keypoints' own 3D points.
+
+    Every keypoint gets a monocular surface point X = MLP_mono([f, PE(2uv - 1)]) about the
+    object's centre in its own camera's axes (supervised by the rendered depth). A query keypoint
+    matches the reference keypoints by scaled cosine similarity of projections of its refined
+    feature f^ and their features; x^Q = its own X, x^R = sum_j softmax_j(s_ij / tau) X_ref_j, and
+    dR = wSVD(x^Q -> x^R, c). The match logits are supervised directly (L_match, from the
+    rendered surface points), so what is learned is local matching plus monocular shape, both of
+    which transfer across categories better than a rotation regressed from pooled features.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        C = cfg.embed_dim
+        self.pe_freqs, self.confidence, self.tau = cfg.pe_freqs, cfg.confidence, cfg.match_tau
+        self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
+        self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
+        self.conf = Mlp(C + 1, C, 1)
+
+    def monocular_points(self, feats: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """(B, K, C), (B, K, 2) -> (B, K, 3) each keypoint's surface point about the object's centre."""
+        return self.mono(torch.cat([feats, positional_encoding(2.0 * uv - 1.0, self.pe_freqs)], dim=-1))
+
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor, f_query: torch.Tensor, f_ref: torch.Tensor,
+                uv_ref: torch.Tensor) -> dict[str, torch.Tensor]:
+        x_q = self.monocular_points(f_query, uv)  # (B, K, 3)
+        x_ref = self.monocular_points(f_ref, uv_ref)  # (B, K', 3)
+        q = F.normalize(self.to_query(feats), dim=-1)  # (B, K, C)
+        k = F.normalize(self.to_key(f_ref), dim=-1)  # (B, K', C)
+        logits = (q @ k.mT) / self.tau  # (B, K, K')
+        match = torch.softmax(logits, dim=-1)
+        x_r = match @ x_ref  # (B, K, 3)
+        peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
+        conf = torch.sigmoid(self.conf(torch.cat([feats, peak], dim=-1))[..., 0]) if self.confidence \
+            else torch.ones_like(x_q[..., 0])
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=SVD_GRADIENT_FLOOR)  # (B, 3, 3)
+        return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": x_q[..., 2],
+                "match_logits": logits, "points_ref_own": x_ref}
+
+
 def build_pose_head(cfg: ModelConfig) -> nn.Module:
+    if cfg.regression == "correspondence" and cfg.points == "match":
+        return MatchingHead(cfg)
     return {"correspondence": CorrespondenceHead, "dense": DenseRegressionHead,
             "global": GlobalRegressionHead}[cfg.regression](cfg)

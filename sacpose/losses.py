@@ -1,7 +1,7 @@
 """Training losses (paper eq. 5, 8, 12-13, 17-18; weights from LossConfig).
 
 L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + pts_weight L_pts
-    + geometry_weight L_geo
+    + geometry_weight L_geo + match_weight L_match
 - L_pts = mean_i(c_i e_i - alpha log c_i), e_i = 1/2 (||x^R - sg(t)||^2 + ||sg(x^R) - t||^2),
   t = dR_gt x^Q: the first term trains the reference point, the second the query point (depth).
 - L_rot = ||6D(dR) - 6D(dR_gt)||_1 (sum over the 6 numbers, mean over the batch).
@@ -9,7 +9,8 @@ L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + p
 - L_rec(image) = rec_pixel_weight * masked MSE + rec_perceptual_weight * VGG19 distance of the
   masked images (the foreground is what is reconstructed).
 - L_geo (not in the paper; model.points=object): x^Q and x^R against the surface points the
-  renderer's depth gives for free (``geometry_loss``).
+  renderer's depth gives for free (``geometry_loss``); L_match (model.points=match): cross-entropy
+  of the match logits against the reference keypoint each query keypoint's surface point lands on.
 With symmetric training every direction-wise tensor is stacked [query-as-query; ref-as-query]
 and L_rot, L_pts are means over both directions.
 """
@@ -45,6 +46,27 @@ def geometry_loss(points_query: torch.Tensor, points_ref: torch.Tensor, target_q
     target_ref = target_query @ dR_gt.mT  # (D, K, 3) the same surface points in reference axes
     e = (points_query - target_query).square().sum(-1) + (points_ref - target_ref).square().sum(-1)  # (D, K)
     return (weight * e).sum() / weight.sum().clamp_min(1e-6)
+
+
+def match_targets(target_query: torch.Tensor, weight_query: torch.Tensor, target_ref: torch.Tensor,
+                  weight_ref: torch.Tensor, dR_gt: torch.Tensor, radius: float) -> torch.Tensor:
+    """Index of the reference keypoint each query keypoint sees (D, K) int64, -1 where none does.
+
+    A query keypoint's surface point moved to the reference camera (dR_gt t^Q) matches the nearest
+    reference keypoint on the object if it lies within ``radius`` (world units) of its surface point.
+    """
+    moved = target_query @ dR_gt.mT  # (D, K, 3)
+    dist = torch.cdist(moved, target_ref)  # (D, K, K')
+    dist = dist.masked_fill(weight_ref[:, None, :] <= 0, float("inf"))
+    best, index = dist.min(dim=-1)  # (D, K)
+    return torch.where((best < radius) & (weight_query > 0), index, torch.full_like(index, -1))
+
+
+def match_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of match logits (D, K, K') against reference indices (D, K) (-1 = no match)."""
+    if not (targets >= 0).any():
+        return logits.new_zeros(())
+    return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-1)
 
 
 def rotation_loss(dR: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
@@ -102,15 +124,20 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     pts = zero
     if "points_ref" in out:
         pts = points_loss(out["points_ref"], out["points_query"], dR_gt, out["confidence"], cfg.alpha)
-    geo = zero
+    geo = match = zero
     if surface is not None and cfg.geometry_weight > 0:
         heatmap = out.get("heatmap")
         target = keypoint_targets(surface[0], heatmap)  # (2B, K, 3)
         weight = keypoint_targets(surface[1], heatmap)  # (2B, K)
         geo = geometry_loss(out["points_query"], out["points_ref"], target, weight, dR_gt)
+        if "match_logits" in out and cfg.match_weight > 0:  # image side [q; r] -> the partner of each direction
+            partner, partner_weight = target.roll(B, dims=0), weight.roll(B, dims=0)
+            targets = match_targets(target, weight, partner, partner_weight, dR_gt, cfg.match_radius)
+            match = match_loss(out["match_logits"], targets)
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
-            + cfg.geometry_weight * geo)
+            + cfg.geometry_weight * geo + cfg.match_weight * match)
     with torch.no_grad():
         err = angular_error_deg(out["dR"][:B], dR_gt[:B]).mean()
     return {"loss": loss, "rec": rec.detach(), "mask": mask.detach(), "rot": rot.detach(),
-            "pts": pts.detach(), "geo": geo.detach(), "rot_error_deg": err}
+            "pts": pts.detach(), "geo": geo.detach(), "match": match.detach(),
+            "rot_error_deg": err}

@@ -37,9 +37,9 @@ class SACPose(nn.Module):
     def __init__(self, cfg: ModelConfig = ModelConfig(), loss: LossConfig = LossConfig()):
         super().__init__()
         self.cfg, self.loss_cfg = cfg, loss
-        if loss.geometry_weight > 0 and (cfg.points != "object" or cfg.regression != "correspondence"
+        if loss.geometry_weight > 0 and (cfg.points == "ray" or cfg.regression != "correspondence"
                                          or cfg.keypoints == "random"):
-            raise ValueError("loss.geometry_weight > 0 needs model.points=object, model.regression=correspondence "
+            raise ValueError("loss.geometry_weight > 0 needs model.points=object or match, model.regression=correspondence "
                              f"and learned or dense keypoints (got points={cfg.points}, regression={cfg.regression}, "
                              f"keypoints={cfg.keypoints})")
         self.backbone = ViTBackbone(cfg)
@@ -83,7 +83,7 @@ class SACPose(nn.Module):
         if not symmetric:  # inference: only the query image acts as query
             f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]
         f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (D, K, C)
-        out.update(self.pose_head(f_hat, uv_q))  # dR (D, 3, 3), points, confidence
+        out.update(self.pose_head(f_hat, uv_q, f_q, f_r, uv_r))  # dR (D, 3, 3), points, confidence
         return out
 
     @torch.no_grad()

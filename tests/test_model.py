@@ -10,7 +10,8 @@ import torch
 from sacpose import LossConfig, ModelConfig, SACPose, model_preset, random_rotations
 from sacpose.backbone import ViTBackbone
 from sacpose.heads import lift_to_query_frame
-from sacpose.losses import points_loss
+from sacpose.keypoints import LearnedKeypoints
+from sacpose.losses import geometry_loss, points_loss
 from sacpose.perceptual import VGG19_LAYOUT, _conv_indices
 
 # Small enough for fast forward+backward, large enough to hold every module of the paper.
@@ -96,7 +97,7 @@ def test_forward_shapes_croco_vitb():
 def test_batch_input_contract_and_symmetric_losses_are_finite():
     model = SACPose(TINY)
     losses = model.compute_losses(make_batch(3, TINY.image_size))
-    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "rot_error_deg"}
+    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "rot_error_deg"}
     assert all(torch.isfinite(v) for v in losses.values())
     assert losses["loss"].requires_grad and not losses["rot_error_deg"].requires_grad
 
@@ -242,3 +243,78 @@ def test_vgg_perceptual_from_local_file(tmp_path):
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"missing keys: \['features\.34\.weight'\]"):
         SACPose(TINY, LossConfig(vgg_weights=str(path)))
+
+
+# ----------------------------------------------------------------------------- keypoints and surface points
+
+def test_the_mask_steers_learned_keypoint_heatmaps():
+    """Cosine similarity cancels the scale F' = F (.) M puts in; the log-mask in the logits does not."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, keypoints="learned", n_kpt=8)
+    extractor = LearnedKeypoints(cfg)
+    feats = torch.randn(2, 16, cfg.embed_dim)  # (B, N, C)
+    grid_uv = torch.rand(16, 2)
+    mask = (torch.rand(2, 16) > 0.5).float()
+    heatmap = extractor(feats * mask[..., None], grid_uv, mask).heatmap  # (B, K, N)
+    off_mask = (heatmap * (1 - mask[:, None, :])).sum(-1)  # (B, K) mass on zeroed patches
+    assert off_mask.max() < 1e-4
+    unsteered = extractor(feats * mask[..., None], grid_uv, torch.ones_like(mask)).heatmap
+    assert (unsteered * (1 - mask[:, None, :])).sum(-1).mean() > 0.1  # what the mask alone did before
+
+
+def surface_batch(B: int, S: int, grid: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    batch = make_batch(B, S, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    for side in ("query", "ref"):
+        batch[f"{side}_points"] = torch.rand(B, grid * grid, 3, generator=g) - 0.5
+        batch[f"{side}_points_weight"] = (torch.rand(B, grid * grid, generator=g) > 0.3).float()
+    return batch
+
+
+@pytest.mark.parametrize("points", ["object", "match"])
+@pytest.mark.parametrize("keypoints", ["dense", "learned"])
+def test_object_points_with_geometry_loss_train_every_parameter(keypoints, points):
+    torch.manual_seed(0)
+    cfg = replace(TINY, points=points, keypoints=keypoints)
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.grid_size))
+    losses["loss"].backward()
+    assert losses["geo"] > 0 and torch.isfinite(losses["loss"])
+    assert (losses["match"] > 0) == (points == "match")
+    assert params_without_grad(model) == []
+    model.eval()
+    b = make_batch(2, cfg.image_size)
+    assert is_rotation(model.predict_rotation(b["query"], b["ref"]))
+
+
+def test_geometry_loss_is_zero_at_the_rendered_points_and_ignores_the_background():
+    dR = random_rotations(2, torch.Generator().manual_seed(0))  # (D, 3, 3)
+    target = torch.randn(2, 5, 3)
+    weight = torch.tensor([[1.0, 1, 1, 0, 0], [1, 1, 0, 0, 1]])
+    x_r = target @ dR.mT
+    assert geometry_loss(target, x_r, target, weight, dR) < 1e-10
+    noisy = target.clone()
+    noisy[weight == 0] += 5.0  # background keypoints may be anywhere
+    assert geometry_loss(noisy, noisy @ dR.mT, target, weight, dR) < 1e-10
+    assert geometry_loss(target, target @ dR, target, weight, dR) > 1e-2  # transposed dR is wrong
+
+
+def test_geometry_loss_needs_object_points():
+    with pytest.raises(ValueError, match="geometry_weight"):
+        SACPose(replace(TINY, points="ray"), LossConfig(geometry_weight=1.0))
+
+
+def test_match_targets_find_the_reference_keypoint_that_sees_the_point():
+    from sacpose.losses import match_targets
+    g = torch.Generator().manual_seed(0)
+    dR = random_rotations(1, g)
+    ref = torch.rand(1, 6, 3, generator=g) - 0.5  # reference keypoints' surface points (ref axes)
+    order = torch.tensor([[4, 0, 5, 2, 1, 3]])
+    query = ref[:, order[0]] @ dR  # the same points in query axes, shuffled: x^Q = dR^T x^R
+    query[0, 5] += 3.0  # one point nobody sees
+    w = torch.ones(1, 6)
+    targets = match_targets(query, w, ref, w, dR, radius=0.05)
+    assert targets[0, :5].tolist() == order[0, :5].tolist() and targets[0, 5] == -1
+    w_ref = w.clone()
+    w_ref[0, 4] = 0  # a background reference keypoint is never a match
+    assert match_targets(query, w, ref, w_ref, dR, radius=0.05)[0, 0] == -1

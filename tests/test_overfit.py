@@ -18,6 +18,7 @@ and points-loss test.
 Run with `-s` to see the curve.
 """
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -90,10 +91,11 @@ def eval_error(model: SACPose, batch) -> float:
     return float(err)
 
 
-def overfit(batch, max_steps: int = MAX_STEPS) -> tuple[SACPose, list[tuple[int, float]]]:
-    """Train the default preset on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
+def overfit(batch, max_steps: int = MAX_STEPS, **model_overrides) -> tuple[SACPose, list[tuple[int, float]]]:
+    """Train params.yaml's model (with overrides) on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
     torch.manual_seed(0)
-    model = SACPose(load_params(Path(__file__).resolve().parents[1] / "params.yaml").model)
+    cfg = load_params(Path(__file__).resolve().parents[1] / "params.yaml").model
+    model = SACPose(dataclasses.replace(cfg, **model_overrides))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
     warmup = 20  # linear warm-up, then cosine decay over max_steps
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -133,10 +135,12 @@ def one_thread():
 
 
 @pytest.mark.slow
-def test_overfit_eight_pairs(one_thread):
+@pytest.mark.parametrize("overrides", [{}, {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2}],
+                         ids=["params", "learned-keypoints"])
+def test_overfit_eight_pairs(one_thread, overrides):
     batch = fixed_pairs()
     assert batch["query_mask"].mean(dim=(1, 2, 3)).min() > 0.1, "object not in view"
-    model, curve = overfit(batch)
+    model, curve = overfit(batch, **overrides)
     assert curve[-1][1] < TARGET_DEG, f"mean rotation error {curve[-1][1]:.1f} deg after {curve[-1][0]} steps"
     # L_pts must agree with L_rot and wSVD: then the point errors e fall and the confidences rise
     # (the optimum of c e - alpha log c is c = alpha / e). A transposed dR in L_pts alone leaves the
