@@ -106,10 +106,12 @@ stages:
       - metrics/eval.json
       - metrics/predictions.parquet
       - data/shards/test
+      - dvclive/plots/metrics
       - pipeline/report.py
       - pipeline/loader.py
     params:
       - evaluate.seed
+      - train.log_every_steps
     outs:
       - reports:
           cache: false

@@ -6,7 +6,8 @@ Writes ``reports/``: ``test_pairs.png`` (test pairs as the model sees them: quer
 reference, masks), ``qualitative_<category>.png`` (the paper's figure: the query with the
 pose drawn as axis arrows, ground truth in blue, prediction in green, R_query = dR^T R_ref,
 for the best, median and worst pair of each unseen category), ``curves_test.png``
-(accuracy vs threshold, error vs angle) and ``index.html`` (the metrics table and these
+(accuracy vs threshold, error vs angle), ``learning_curve.png`` (train-subset and validation
+mAE per epoch, from dvclive) and ``index.html`` (the metrics table and these
 images; open it with any browser, no server).
 """
 from __future__ import annotations
@@ -83,6 +84,43 @@ def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Pat
     return written
 
 
+LIVE_PLOTS = Path("dvclive/plots/metrics")
+
+
+def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) of a dvclive metric TSV (header ``step<TAB>name``); empty arrays if absent."""
+    if not path.is_file():
+        return np.zeros(0), np.zeros(0)
+    rows = [line.split("\t") for line in path.read_text().splitlines()[1:] if line.strip()]
+    return np.array([float(r[0]) for r in rows]), np.array([float(r[1]) for r in rows])
+
+
+def learning_curve(live_plots: Path, log_every_steps: int, out: Path) -> Path | None:
+    """PNG of train-subset and validation mAE against the training step (dvclive's per-epoch logs)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {name: read_curve(live_plots / split / "mae_deg.tsv")
+              for name, split in (("training pairs (no augmentation)", "train_eval"),
+                                  ("validation (seen categories, other objects)", "val"))}
+    if not any(len(x) for x, _ in curves.values()):
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    for name, (x, y) in curves.items():
+        if len(x):
+            ax.plot(x * log_every_steps, y, marker="o", label=name)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean angular error (deg)")
+    ax.set_title("Learning curve")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def metrics_table(report: dict) -> str:
     """HTML table: split, method, pairs, mAE, median, Acc@15, Acc@30 (values from eval.json)."""
     head = "<tr><th>split</th><th>method</th><th>pairs</th><th>mAE (deg)</th><th>median (deg)</th>" \
@@ -128,6 +166,9 @@ def run(params: Params) -> Path:
     if curves.is_file():
         images["accuracy vs threshold and error vs angle, unseen categories"] = REPORTS / "curves_test.png"
         shutil.copyfile(curves, REPORTS / "curves_test.png")
+    curve = learning_curve(LIVE_PLOTS, params.train.log_every_steps, REPORTS / "learning_curve.png")
+    if curve is not None:
+        images["learning curve: training pairs and validation, mAE per epoch"] = curve
     method = "sacpose" if "sacpose" in report.get("test", {}) else next(iter(report.get("test", {"identity": 0})))
     for category, path in qualitative(dataset, predictions, method).items():
         images[f"{category}: best, median and worst pair ({method})"] = path

@@ -64,6 +64,17 @@ def fingerprint(params: Params) -> str:
     return "-".join(p[:12] for p in parts)
 
 
+TRAIN_EVAL_PAIRS = 256  # training pairs scored after every epoch, beside validation
+
+
+def make_train_eval_loader(split_dir: Path, params: Params):
+    """A fixed, evenly spaced subset of the training pairs, without augmentation (as val is scored)."""
+    full = make_loader(split_dir, params.model.image_size, params.train.batch_size, augment=False,
+                       canonical=params.model.canonical_inplane, rank=0, world_size=1).dataset
+    subset = torch.utils.data.Subset(full, list(range(0, len(full), max(1, len(full) // TRAIN_EVAL_PAIRS))))
+    return torch.utils.data.DataLoader(subset, batch_size=params.train.batch_size)
+
+
 def build_model(params: Params) -> SACPose:
     torch.manual_seed(params.train.seed)  # the initial weights come from the train seed
     return SACPose(params.model, params.loss)
@@ -79,6 +90,7 @@ def run(params: Params) -> SACPose:
                                points_grid=params.model.grid_size if params.loss.geometry_weight > 0 else 0)
     val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
                              rank=0, world_size=1, canonical=params.model.canonical_inplane) if (SHARDS / "val" / "manifest.json").is_file() else None
+    train_eval_loader = make_train_eval_loader(SHARDS / "train", params)
     model = build_model(params)
     log.info("model: %.2fM parameters, %d train pairs, %d steps per epoch on %d process(es)",
              sum(p.numel() for p in model.parameters()) / 1e6, len(train_loader.dataset), len(train_loader), world)
@@ -88,7 +100,8 @@ def run(params: Params) -> SACPose:
         resuming = load_checkpoint(CHECKPOINT, fingerprint(params)) is not None
         live = Live(dir=str(LIVE_DIR), resume=resuming, save_dvc_exp=False, dvcyaml=None)
         live.log_params({"train": to_mapping(cfg), "model": to_mapping(params.model)})
-    model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live)
+    model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live,
+                  train_eval_loader=train_eval_loader)
     if rank == 0:
         save_model(MODEL_PATH, model, to_mapping(params), split_digest=split_digest(), code_version=code_version())
         live.end()

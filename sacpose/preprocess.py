@@ -267,39 +267,47 @@ def mask_to_float(masks: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 def patch_surface_points(depth: np.ndarray, offset: tuple[float, float], K: np.ndarray, R: np.ndarray,
                          cam_pos: np.ndarray, transform: np.ndarray, theta_deg: float, out_size: int,
-                         grid: int, min_coverage: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+                         grid: int, samples_per_side: int = 4, min_coverage: float = 0.25
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Object-centred surface points of the model input's patches: (points (grid^2, 3), weight (grid^2,)).
 
     ``depth`` (h, w) float32 camera-frame z (0 = background) of the render crop whose pixel
     (0, 0) lies at ``offset``; ``K``, ``R`` (world to camera, OpenCV) and ``cam_pos`` of the
     render; ``transform`` the full-image -> input affine of :func:`prepare_view` and
-    ``theta_deg`` the in-plane turn it applied. Every input pixel is traced back to the render
-    (nearest pixel), lifted to the camera frame with its depth, moved to the object's centre
-    (the world origin, at ``-R @ cam_pos`` in the camera) and turned with the image
-    (``Rz(-theta)``, as :func:`fold_inplane` turns R): the result is R' X_world, so the same
-    surface point seen from another view is dR' times it. Per patch (row-major, as the
-    model's tokens) the mean over its object pixels; weight = the patch's object fraction,
-    0 below ``min_coverage``.
+    ``theta_deg`` the in-plane turn it applied. Sample points of the input (``samples_per_side``^2
+    evenly spaced per patch) are traced back to the render (nearest pixel), lifted to the camera
+    frame with their depth, moved to the object's centre (the world origin, at ``-R @ cam_pos``
+    in the camera) and turned with the image (``Rz(-theta)``, as :func:`fold_inplane` turns R):
+    the result is R' X_world, so the same surface point seen from another view is dR' times it.
+    Per patch (row-major, as the model's tokens) the mean over its samples on the object;
+    weight = the patch's object fraction, 0 below ``min_coverage``.
     """
-    S = out_size
-    centres = (np.arange(S, dtype=np.float64) + 0.5)
-    uu, vv = np.meshgrid(centres, centres)  # (S, S) input pixel centres
-    back = np.linalg.inv(transform)  # input -> full image
-    u = back[0, 0] * uu + back[0, 1] * vv + back[0, 2]
-    v = back[1, 0] * uu + back[1, 1] * vv + back[1, 2]
+    patch = out_size / grid
+    n = max(1, min(samples_per_side, int(patch)))
+    offsets = (np.arange(n) + 0.5) * (patch / n)  # sample centres within a patch
+    centres = (np.arange(grid)[:, None] * patch + offsets[None]).reshape(-1)  # (grid n,) input coordinates
+    uu, vv = np.meshgrid(centres, centres)  # (G n, G n)
+    # input -> full image: the 2x2 inverse in closed form (np.linalg.inv costs milliseconds a call
+    # through LAPACK on a busy machine, and this runs twice per pair)
+    (a, b, tx), (c, d, ty) = transform[0], transform[1]
+    det = a * d - b * c
+    du, dv = uu - tx, vv - ty
+    u = (d * du - b * dv) / det
+    v = (-c * du + a * dv) / det
     col = np.floor(u - offset[0]).astype(np.int64)
     row = np.floor(v - offset[1]).astype(np.int64)
     inside = (col >= 0) & (col < depth.shape[1]) & (row >= 0) & (row < depth.shape[0])
-    z = np.zeros((S, S))
+    z = np.zeros(u.shape)
     z[inside] = depth[row[inside], col[inside]]
-    valid = z > 0  # (S, S)
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T  # (S, S, 3)
+    valid = z > 0  # (G n, G n)
+    (fx, skew, cx), (_, fy, cy) = K[0], K[1]  # pinhole K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
+    y = (v - cy) / fy
+    rays = np.stack([(u - cx - skew * y) / fx, y, np.ones_like(u)], axis=-1)  # (G n, G n, 3) K^-1 [u, v, 1]
     camera = rays * z[..., None] + (np.asarray(R) @ np.asarray(cam_pos, dtype=np.float64))  # minus the centre -R c
-    turned = camera @ rot_z(-theta_deg).T  # (S, S, 3) R' X_world
-    p = S // grid
-    cells = valid.reshape(grid, p, grid, p).sum(axis=(1, 3)).reshape(-1)  # (G^2,) object pixels per patch
-    sums = (turned * valid[..., None]).reshape(grid, p, grid, p, 3).sum(axis=(1, 3)).reshape(-1, 3)
+    turned = camera @ rot_z(-theta_deg).T  # R' X_world
+    cells = valid.reshape(grid, n, grid, n).sum(axis=(1, 3)).reshape(-1)  # (G^2,) samples on the object
+    sums = (turned * valid[..., None]).reshape(grid, n, grid, n, 3).sum(axis=(1, 3)).reshape(-1, 3)
     points = sums / np.maximum(cells, 1)[:, None]
-    coverage = cells / float(p * p)
+    coverage = cells / float(n * n)
     weight = np.where(coverage >= min_coverage, coverage, 0.0)
     return points.astype(np.float32), weight.astype(np.float32)

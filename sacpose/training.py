@@ -174,10 +174,15 @@ def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torc
 
 
 def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Path, fingerprint: str,
-          val_loader=None, live=None, on_epoch: Callable[[int, dict], None] | None = None) -> torch.nn.Module:
+          val_loader=None, live=None, on_epoch: Callable[[int, dict], None] | None = None,
+          train_eval_loader=None) -> torch.nn.Module:
     """Train ``model`` for ``cfg.epochs``; resumes from ``checkpoint`` when it matches ``fingerprint``.
 
-    ``live`` is a dvclive.Live (rank 0 only) or None. Returns the trained (unwrapped) model.
+    ``live`` is a dvclive.Live (rank 0 only) or None. After every epoch the model is scored on
+    ``val_loader`` (logged as ``val/...``) and on ``train_eval_loader`` (a fixed subset of the
+    training pairs without augmentation, ``train_eval/...``): the two curves side by side show
+    whether the model fits at all and whether what it fits generalises. Returns the trained
+    (unwrapped) model.
     """
     rank, world = distributed_context()
     device = resolve_device(cfg.device)
@@ -232,14 +237,17 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             if cfg.max_steps and step >= cfg.max_steps:
                 break
         summary = {}
-        if val_loader is not None and rank == 0:
-            result = rotation_errors(model, val_loader, device)
-            summary = summarise_errors(result["error_deg"])
+        for name, loader in (("train_eval", train_eval_loader), ("val", val_loader)):
+            if loader is None or rank != 0:
+                continue
+            scores = summarise_errors(rotation_errors(model, loader, device)["error_deg"])
             if live is not None:
                 for key in ("mae_deg", "acc15", "acc30"):
-                    if summary[key] is not None:
-                        live.log_metric(f"val/{key}", summary[key], plot=True)
-            log.info("epoch %d: val %s", epoch, summary)
+                    if scores[key] is not None:
+                        live.log_metric(f"{name}/{key}", scores[key], plot=True)
+            log.info("epoch %d (step %d): %s %s", epoch, step, name, scores)
+            if name == "val":
+                summary = scores
         if rank == 0:
             finished = epoch == cfg.epochs - 1 or bool(cfg.max_steps and step >= cfg.max_steps)
             save_checkpoint(checkpoint, model=model.state_dict(), optimizer=optimizer.state_dict(),
