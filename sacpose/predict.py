@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,9 @@ import torch
 from .checkpoint import CheckpointError, load_model
 from .geometry import matrix_to_axis_angle, matrix_to_quaternion
 from .model import SACPose
-from .preprocess import canonical_turn_deg, prepare_view, unfold_turns
+from .preprocess import CANONICAL_MIN_STRENGTH, canonical_turn_deg, canonical_turn_strength, prepare_view, unfold_turns
+
+log = logging.getLogger(__name__)
 
 
 class InputError(ValueError):
@@ -95,6 +98,13 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
     """dR between the two images as given; a model with canonical_inplane sees them canonically turned."""
     size = model.cfg.image_size
     turns = [canonical_turn_deg(rgba) if model.cfg.canonical_inplane else 0.0 for rgba in (query_rgba, ref_rgba)]
+    if model.cfg.canonical_inplane:
+        for name, rgba in (("query", query_rgba), ("reference", ref_rgba)):
+            strength = canonical_turn_strength(rgba)
+            if strength < CANONICAL_MIN_STRENGTH:
+                log.warning("%s image: its shading barely shows which side is lit (canonical-turn strength %.3f < "
+                            "%.2f); the model's in-plane turn assumes light from above and no camera roll, so "
+                            "expect an in-plane error up to 180 deg", name, strength, CANONICAL_MIN_STRENGTH)
     query, _ = model_inputs(query_rgba, size, turns[0])
     ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model(query[None], ref[None], symmetric=False, reconstruct=False)

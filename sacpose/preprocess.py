@@ -29,12 +29,40 @@ import numpy as np
 import torch
 
 __all__ = [
-    "rot_z", "fold_inplane", "canonical_turn_deg", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
+    "rot_z", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
     "crop_transform", "warp", "composite", "to_tensor", "prepare_view", "image_to_float", "mask_to_float", "patch_surface_points",
 ]
 
 
 # --- rotations --------------------------------------------------------------------------------
+
+def _intensity_offset(rgba: np.ndarray, caller: str) -> tuple[float, float, float]:
+    """(du, dv) from the mask centroid to the intensity centroid, and the mask's RMS radius (px)."""
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise ValueError(f"{caller}: rgba must be (H, W, 4), got {rgba.shape}")
+    mask = (rgba[..., 3] >= 128).astype(np.float32)
+    luminance = rgba[..., :3].astype(np.float32).mean(axis=-1) * mask  # (H, W)
+    shape, light = cv2.moments(mask), cv2.moments(luminance)
+    if shape["m00"] == 0 or light["m00"] <= 1e-6 * shape["m00"]:
+        return 0.0, 0.0, 0.0
+    radius = float(np.sqrt((shape["mu20"] + shape["mu02"]) / shape["m00"]))
+    return (light["m10"] / light["m00"] - shape["m10"] / shape["m00"],
+            light["m01"] / light["m00"] - shape["m01"] / shape["m00"], radius)
+
+
+CANONICAL_MIN_STRENGTH = 0.02  # below: the shading barely says which side is bright, the turn is a guess
+
+
+def canonical_turn_strength(rgba: np.ndarray) -> float:
+    """How clearly the shading fixes the canonical turn: centroid offset / the mask's RMS radius.
+
+    On the default renders (light from above) the median is about 0.05 and 14 % of the test views
+    fall below CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a
+    flat-coloured photo, falls below it too, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
+    """
+    du, dv, radius = _intensity_offset(rgba, "canonical_turn_strength")
+    return float(np.hypot(du, dv) / radius) if radius > 0 else 0.0
+
 
 def canonical_turn_deg(rgba: np.ndarray) -> float:
     """Counter-clockwise on-screen turn (degrees) that puts an object in its canonical in-plane pose.
@@ -49,15 +77,7 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     mAE 70.7 vs 91.9 deg as identity in the turned frames; flip right 87 % vs 66 %), because
     light from above makes the same side bright in both views. Empty or flat object: 0.
     """
-    if rgba.ndim != 3 or rgba.shape[2] != 4:
-        raise ValueError(f"canonical_turn_deg: rgba must be (H, W, 4), got {rgba.shape}")
-    mask = (rgba[..., 3] >= 128).astype(np.float32)
-    luminance = rgba[..., :3].astype(np.float32).mean(axis=-1) * mask  # (H, W)
-    shape, light = cv2.moments(mask), cv2.moments(luminance)
-    if shape["m00"] == 0 or light["m00"] <= 1e-6 * shape["m00"]:
-        return 0.0
-    du = light["m10"] / light["m00"] - shape["m10"] / shape["m00"]
-    dv = light["m01"] / light["m00"] - shape["m01"] / shape["m00"]
+    du, dv, _ = _intensity_offset(rgba, "canonical_turn_deg")
     if du * du + dv * dv < 1e-12:
         return 0.0
     # turning by theta maps a direction at angle phi (from +u towards +v) to phi - theta; want +v

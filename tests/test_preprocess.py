@@ -215,3 +215,33 @@ def test_unfold_turns_inverts_folding_both_images():
         t_q, t_r = rng.uniform(-180, 180, 2)
         folded = fold_inplane(R_r, t_r) @ fold_inplane(R_q, t_q).T
         assert np.allclose(unfold_turns(folded, t_q, t_r), R_r @ R_q.T, atol=1e-12)
+
+
+def test_canonical_turn_strength_tells_shading_from_flat_colour(caplog):
+    """Lit from one side the turn is well defined; a flat-coloured object gives no cue and predict says so."""
+    import logging
+    from sacpose.preprocess import CANONICAL_MIN_STRENGTH, canonical_turn_strength
+
+    size = 64
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    disc = ((xx - 32) ** 2 + (yy - 32) ** 2 < 20 ** 2)
+    lit = np.clip(255 * (0.3 + 0.7 * yy / size), 0, 255)  # brighter towards the bottom
+    shaded = np.dstack([np.where(disc, lit, 0)] * 3 + [disc * 255]).astype(np.uint8)
+    flat = np.dstack([disc * 180] * 3 + [disc * 255]).astype(np.uint8)
+    assert canonical_turn_strength(shaded) > 5 * CANONICAL_MIN_STRENGTH
+    assert canonical_turn_strength(flat) < 1e-6
+    assert canonical_turn_strength(np.zeros((8, 8, 4), np.uint8)) == 0.0
+
+    import torch
+    from sacpose import SACPose
+    from sacpose.config import ModelConfig
+    from sacpose.predict import predict
+    torch.manual_seed(0)
+    model = SACPose(ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1,
+                                interaction_heads=2, keypoints="dense", keypoint_heads=2, correspondence_depth=1,
+                                correspondence_heads=2, decoder_dim=16, canonical_inplane=True)).eval()
+    with caplog.at_level(logging.WARNING, logger="sacpose.predict"):
+        predict(model, shaded, shaded)
+        assert "canonical-turn strength" not in caplog.text
+        predict(model, shaded, flat)
+    assert "reference image: its shading barely shows" in caplog.text
