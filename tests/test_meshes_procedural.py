@@ -119,3 +119,15 @@ def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
     categories = table.column("category").to_pylist()
     assert len(set(categories)) == len(procedural.CATEGORIES)
     assert all(categories.count(c) == 3 for c in set(categories))
+
+
+def test_assemblies_are_added_on_request_and_vary(tmp_path):
+    from pipeline.meshsets import build_procedural
+    from pipeline.params import MeshesConfig
+    rows = build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1, assemblies=3), tmp_path)
+    assemblies = [r for r in rows if r["category"] == "assembly"]
+    assert len(assemblies) == 3 and len(rows) == 4
+    meshes = [trimesh.load(r["mesh_path"], force="mesh") for r in assemblies]
+    assert all(np.isclose(m.extents.max(), 1.0, atol=1e-3) for m in meshes)  # normalised like every family
+    assert len({len(m.faces) for m in meshes}) == 3  # different part layouts
+    assert build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1), tmp_path / "none")[0]["category"] == "mug"

@@ -119,3 +119,16 @@ def test_stage_writes_split_json_and_reports_bad_requests(tmp_path, caplog):
     with caplog.at_level(logging.ERROR):
         assert split_stage.main(argv) == 2
     assert "sofa not in the mesh set; available categories: bench, car, chair, lamp, mug" in caplog.text
+
+
+def test_train_only_categories_are_never_unseen_and_do_not_change_the_draw():
+    plain = make_split(ROWS, SplitConfig(test_category_count=2, seed=5))
+    rows = ROWS + index_rows({"assembly": 12})
+    with_family = make_split(rows, SplitConfig(test_category_count=2, seed=5, train_only_categories=("assembly",)))
+    assert with_family["splits"]["test"]["categories"] == plain["splits"]["test"]["categories"]
+    assert "assembly" in with_family["splits"]["train"]["categories"]
+    for seed in range(20):  # whatever the seed, the family trains
+        doc = make_split(rows, SplitConfig(test_category_count=3, seed=seed, train_only_categories=("assembly",)))
+        assert "assembly" not in doc["splits"]["test"]["categories"]
+    with pytest.raises(SplitError, match="train_only_categories"):
+        make_split(rows, SplitConfig(test_categories=("assembly", "mug"), train_only_categories=("assembly",)))
