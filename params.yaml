@@ -92,8 +92,8 @@ loss:
   rec_pixel_weight: 5.0  # lambda_1: masked pixel MSE inside L_rec
   rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
   vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
-  geometry_weight: 1.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
-  match_weight: 1.0  # L_match: cross-entropy of the match logits against the rendered correspondences (points=match)
+  geometry_weight: 10.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
+  match_weight: 5.0  # L_match: cross-entropy of the match logits against the rendered correspondences (points=match)
   match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
 
 train:

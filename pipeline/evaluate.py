@@ -193,7 +193,7 @@ def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
     for name, path in named:
         if path.is_file():
             models[name], checkpoint = load_model(path, device)
-            log.info("model %s: %s (code %s)", name, path, checkpoint.get("code_version"))
+            log.info("model %s: %s (split %s)", name, path, str(checkpoint.get("split_digest", "?"))[:12])
         else:
             log.warning("%s not found: %s is not scored", path, name)
     report, rows = {}, []

@@ -4,7 +4,8 @@
     torchrun --nproc_per_node=N -m pipeline.train     # DistributedDataParallel
 
 Reads ``data/shards/train`` (and ``val`` for per-epoch validation), writes
-``models/sacpose.pt`` (weights, resolved params, split digest, code version) and keeps
+``models/sacpose.pt`` (weights, resolved params, split digest: the same code, params and data
+give the same bytes), ``models/sacpose.provenance.json`` (the git commit; not hashed by DVC) and keeps
 ``models/checkpoints/last.pt``: a rerun after an interruption resumes from it. Logs every
 loss term, the learning rate and pairs/s with dvclive under ``dvclive/``.
 """
@@ -20,6 +21,7 @@ import torch
 
 from pipeline.cli import stage_parser, start_stage, timed
 from pipeline.config import to_mapping
+from pipeline.files import write_atomic
 from pipeline.loader import make_loader
 from pipeline.params import Params, section_digest
 from sacpose.checkpoint import save_model
@@ -29,6 +31,7 @@ from sacpose.training import distributed_context, load_checkpoint, seed_everythi
 log = logging.getLogger("pipeline.train")
 SHARDS = Path("data/shards")
 MODEL_PATH = Path("models/sacpose.pt")
+PROVENANCE_PATH = Path("models/sacpose.provenance.json")  # not a DVC output: provenance only
 CHECKPOINT = Path("models/checkpoints/last.pt")
 LIVE_DIR = Path("dvclive")
 
@@ -103,7 +106,11 @@ def run(params: Params) -> SACPose:
     model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live,
                   train_eval_loader=train_eval_loader)
     if rank == 0:
-        save_model(MODEL_PATH, model, to_mapping(params), split_digest=split_digest(), code_version=code_version())
+        # The commit goes beside the model, not into it: the same code and data must give the same
+        # bytes whatever commit they were run from (a README edit must not change dvc.lock).
+        save_model(MODEL_PATH, model, to_mapping(params), split_digest=split_digest())
+        write_atomic(PROVENANCE_PATH, json.dumps({"code_version": code_version(), "split_digest": split_digest()},
+                                                 indent=1).encode())
         live.end()
         log.info("wrote %s", MODEL_PATH)
     return model

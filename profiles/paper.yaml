@@ -8,6 +8,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   source: procedural
   seed: 0
   objects_per_category: 200  # a larger set for a GPU run
+  assemblies: 0  # the paper trains on real categories only
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -40,6 +41,7 @@ split:
   seed: 0
   test_categories: []
   test_category_count: 3
+  train_only_categories: [assembly]
   val_fraction: 0.1
 
 pack:
@@ -78,6 +80,8 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
+  points: ray  # the paper's x^Q = normalise([x, y, pseudo-depth])
+  match_tau: 0.05  # unused with points=ray
   keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
@@ -90,6 +94,9 @@ loss:
   rec_pixel_weight: 5.0  # lambda_1: masked pixel MSE inside L_rec
   rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
   vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
+  geometry_weight: 0.0  # not in the paper
+  match_weight: 0.0  # not in the paper
+  match_radius: 0.15
 
 train:
   seed: 0

@@ -2,7 +2,9 @@
 
 ``models/sacpose.pt`` is a dict: ``version`` (this module's FORMAT_VERSION), ``model``
 (state dict), ``params`` (the full resolved params as plain YAML types; ``model`` and
-``loss`` sections rebuild the network), ``split_digest`` and ``code_version``.
+``loss`` sections rebuild the network), ``split_digest`` and any further metadata the caller
+passes. The training stage keeps the git commit out of it (in a sidecar file), so that the
+same code and data give the same model bytes.
 """
 from __future__ import annotations
 
@@ -56,8 +58,8 @@ def load_model(path: Path, device: torch.device | str = "cpu") -> tuple[SACPose,
     version = state.get("version")
     if version != FORMAT_VERSION:
         raise CheckpointError(f"{path}: model file format version {version!r}, this code reads version "
-                              f"{FORMAT_VERSION}; retrain with this code or use the code version "
-                              f"{state.get('code_version', 'unknown')} that wrote it")
+                              f"{FORMAT_VERSION}; retrain with this code or use the code version that wrote "
+                              f"it (models/sacpose.provenance.json beside the file names the commit)")
     params = state.get("params") or {}
     # The stored weights replace any pretrained backbone: do not require that file here.
     model_cfg = dataclasses.replace(_config(ModelConfig, params.get("model"), path), backbone_weights=None)

@@ -1,0 +1,45 @@
+"""Learning curves of training probes side by side: train-subset, validation and test mAE against step.
+
+    python scripts/plot_probes.py docs/probes/base.json docs/probes/matchW.json --out docs/probes_curves.png
+
+Each JSON is what ``scripts/probe.py`` writes (``curve``: rows with step, train_mae, val_mae, test_mae).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("probes", nargs="+", type=Path)
+    parser.add_argument("--out", type=Path, default=Path("docs/probes_curves.png"))
+    args = parser.parse_args()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), dpi=110, sharey=True)
+    for path in args.probes:
+        probe = json.loads(path.read_text())
+        rows = [r for r in probe["curve"] if r["step"] > 0]
+        for ax, split in zip(axes, ("train", "val", "test")):
+            ax.plot([r["step"] for r in rows], [r[f"{split}_mae"] for r in rows], marker="o", label=probe["name"])
+    titles = ("training pairs (no augmentation)", "validation (seen categories)", "test (unseen categories)")
+    for ax, title in zip(axes, titles):
+        ax.set_title(title)
+        ax.set_xlabel("training step")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean angular error (deg)")
+    axes[-1].legend(fontsize=8)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
