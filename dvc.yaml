@@ -89,7 +89,6 @@ stages:
       - sacpose
     params:
       - evaluate
-      - render.hfov_deg
       - pack.seed
       - train.batch_size
       - train.device

@@ -27,7 +27,6 @@ from pipeline.cli import stage_parser, start_stage, timed
 from pipeline.loader import PairDataset, make_loader
 from pipeline.params import Params
 from pipeline.shards import decode_view
-from render.camera import intrinsics
 from sacpose.baselines import SiftBaseline
 from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
@@ -64,8 +63,10 @@ def ground_truth(dataset: PairDataset) -> np.ndarray:
     return out
 
 
-def sift_view(dataset: PairDataset, view: int, theta_deg: float, hfov_deg: float):
+def sift_view(dataset: PairDataset, view: int, theta_deg: float):
     """uint8 crop (S, S, 3), mask (S, S) and the intrinsics of the crop for the folded camera.
+
+    K is the view's own stored intrinsics (imported or real data need not share the render's).
 
     The crop transform T maps full-image pixels to crop pixels and includes the in-plane
     turn; since the turn is folded into R (R' = Rz R), the crop's intrinsics are
@@ -75,19 +76,19 @@ def sift_view(dataset: PairDataset, view: int, theta_deg: float, hfov_deg: float
     size = int(dataset.view_size[view])
     image, mask, transform = prepare_view(rgba, SIFT_SIZE, size, theta_deg, None,
                                           (dataset.view_x0[view], dataset.view_y0[view]))
-    K = intrinsics(size, hfov_deg)
+    K = dataset.view_K[view]
     K_crop = transform @ K @ fold_inplane(np.eye(3), theta_deg).T
     rgb = (image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
     return rgb, mask[0].numpy() > 0.5, K_crop
 
 
-def run_sift(dataset: PairDataset, hfov_deg: float, seed: int) -> MethodResult:
+def run_sift(dataset: PairDataset, seed: int) -> MethodResult:
     sift = SiftBaseline(seed=seed)
     dR, fallbacks, start = np.empty((len(dataset), 3, 3)), 0, time.perf_counter()
     for i in tqdm(range(len(dataset)), desc=f"sift {dataset.split}", unit="pair", disable=None):
         p_query, p_ref = dataset.perturbations(i)
-        q, q_mask, K_q = sift_view(dataset, int(dataset.pairs["query"][i]), p_query.theta_deg, hfov_deg)
-        r, r_mask, K_r = sift_view(dataset, int(dataset.pairs["ref"][i]), p_ref.theta_deg, hfov_deg)
+        q, q_mask, K_q = sift_view(dataset, int(dataset.pairs["query"][i]), p_query.theta_deg)
+        r, r_mask, K_r = sift_view(dataset, int(dataset.pairs["ref"][i]), p_ref.theta_deg)
         result = sift(q, r, K_q, K_r, q_mask, r_mask)
         dR[i], fallbacks = result.dR, fallbacks + result.fallback
     return MethodResult(dR, fallbacks=fallbacks, seconds=time.perf_counter() - start)
@@ -130,7 +131,7 @@ def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device
     if "canonical" in params.evaluate.baselines:
         methods["canonical"] = run_canonical(dataset)
     if "sift" in params.evaluate.baselines:
-        methods["sift"] = run_sift(dataset, params.render.hfov_deg, params.evaluate.seed)
+        methods["sift"] = run_sift(dataset, params.evaluate.seed)
     thresholds = params.evaluate.thresholds_deg
     categories = dataset.pairs["category"]
     report, curves, rows = {}, {}, []
@@ -151,14 +152,14 @@ def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device
     return report, curves, rows
 
 
-def write_plots(split: str, curves: dict, out_dir: Path) -> None:
+def write_plots(split: str, curves: dict, out_dir: Path, bin_deg: float) -> None:
     """JSON tables for ``dvc plots`` (one column per method) and a PNG of both plots."""
     out_dir.mkdir(parents=True, exist_ok=True)
     methods = list(curves)
     accuracy = [{"threshold_deg": point["threshold_deg"], **{m: curves[m][0][i]["accuracy"] for m in methods}}
                 for i, point in enumerate(curves[methods[0]][0])]
     bins = list(curves[methods[0]][1])
-    by_angle = [{"gt_angle_deg": float(b.split("-")[0]) + 7.5 if "-" in b else 0.0,
+    by_angle = [{"gt_angle_deg": float(b.split("-")[0]) + bin_deg / 2,  # the bin's centre
                  **{m: curves[m][1][b]["mae_deg"] for m in methods}} for b in bins]
     (out_dir / f"accuracy_{split}.json").write_text(json.dumps(accuracy, indent=1))
     (out_dir / f"error_vs_angle_{split}.json").write_text(json.dumps(by_angle, indent=1))
@@ -203,7 +204,7 @@ def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
             continue
         report[split], curves, split_rows = evaluate_split(split, models, params, device)
         rows += split_rows
-        write_plots(split, curves, METRICS / "plots")
+        write_plots(split, curves, METRICS / "plots", params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),

@@ -11,20 +11,30 @@ from typing import Sequence
 import numpy as np
 
 
+def accuracy_key(threshold_deg: float) -> str:
+    """The summary key of Acc@k: ``acc15`` for 15, ``acc7p5`` for 7.5 (distinct for every threshold)."""
+    return "acc" + f"{float(threshold_deg):g}".replace(".", "p")
+
+
+def number_label(value: float) -> str:
+    """A bin edge as text: ``15`` for 15.0, ``7.5`` for 7.5."""
+    return f"{float(value):g}"
+
+
 def summarise_errors(errors_deg: np.ndarray, thresholds_deg: Sequence[float] = (15.0, 30.0)) -> dict:
     """``{"pairs", "mae_deg", "median_deg", "acc15", "acc30", ...}`` for one set of pairs.
 
-    Acc@k counts errors strictly below k degrees, as a fraction in [0, 1].
+    Acc@k counts errors strictly below k degrees, as a fraction in [0, 1] (key: :func:`accuracy_key`).
     """
     errors = np.asarray(errors_deg, dtype=np.float64)
     if errors.ndim != 1:
         raise ValueError(f"errors_deg must be 1-D, got shape {errors.shape}")
     if len(errors) == 0:
         return {"pairs": 0, "mae_deg": None, "median_deg": None,
-                **{f"acc{int(t)}": None for t in thresholds_deg}}
+                **{accuracy_key(t): None for t in thresholds_deg}}
     summary = {"pairs": int(len(errors)), "mae_deg": float(errors.mean()), "median_deg": float(np.median(errors))}
     for threshold in thresholds_deg:
-        summary[f"acc{int(threshold)}"] = float((errors < threshold).mean())
+        summary[accuracy_key(threshold)] = float((errors < threshold).mean())
     return summary
 
 
@@ -38,10 +48,10 @@ def per_group(errors_deg: np.ndarray, groups: Sequence[str], thresholds_deg=(15.
 
 def per_angle_bin(errors_deg: np.ndarray, gt_angles_deg: np.ndarray, bin_deg: float = 15.0,
                   thresholds_deg=(15.0, 30.0)) -> dict:
-    """Summaries per ground-truth relative angle bin, keyed ``"0-15"``, ``"15-30"``, ..."""
+    """Summaries per ground-truth relative angle bin, keyed ``"0-15"``, ``"15-30"``, ... (``"0-7.5"`` ...)."""
     gt = np.asarray(gt_angles_deg, dtype=np.float64)
     bins = np.floor(gt / bin_deg).astype(int)
-    labels = [f"{int(b * bin_deg)}-{int((b + 1) * bin_deg)}" for b in bins]
+    labels = [f"{number_label(b * bin_deg)}-{number_label((b + 1) * bin_deg)}" for b in bins]
     grouped = per_group(errors_deg, labels, thresholds_deg)
     return dict(sorted(grouped.items(), key=lambda kv: float(kv[0].split("-")[0])))
 

@@ -61,3 +61,25 @@ def test_further_models_are_scored_on_the_same_pairs(packed, monkeypatch):
     ids = {m: [r["pair_id"] for r in rows if r["method"] == m] for m in report}
     assert all(len(v) == pairs and v == ids["sacpose"] for v in ids.values())
     assert report["sacpose"]["mae_deg"] != report["global"]["mae_deg"]
+
+
+def test_sift_uses_each_views_stored_intrinsics(packed, monkeypatch):
+    """External data need not share render.hfov_deg: the crop's K comes from the view's own K."""
+    dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
+    _, _, K_crop = evaluate.sift_view(dataset, 0, 0.0)
+    dataset.view_K = dataset.view_K.copy()
+    dataset.view_K[0] = dataset.view_K[0] @ np.diag([2.0, 2.0, 1.0])  # twice the focal length
+    _, _, K_long = evaluate.sift_view(dataset, 0, 0.0)
+    assert np.isclose(K_long[0, 0], 2 * K_crop[0, 0]) and np.isclose(K_long[1, 1], 2 * K_crop[1, 1])
+
+
+@pytest.mark.parametrize("bin_deg", [15.0, 10.0])
+def test_error_vs_angle_points_sit_at_bin_centres(tmp_path, bin_deg):
+    from sacpose.metrics import accuracy_curve, per_angle_bin
+    errors, gt = np.array([1.0, 2.0, 3.0]), np.array([3.0, 12.0, 40.0])
+    curves = {"m": (accuracy_curve(errors), per_angle_bin(errors, gt, bin_deg))}
+    evaluate.write_plots("test", curves, tmp_path, bin_deg)
+    import json
+    centres = [row["gt_angle_deg"] for row in json.loads((tmp_path / "error_vs_angle_test.json").read_text())]
+    edges = np.floor(gt / bin_deg) * bin_deg
+    assert centres == sorted(set((edges + bin_deg / 2).tolist()))

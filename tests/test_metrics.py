@@ -53,3 +53,11 @@ def test_empty_and_bad_input():
     assert summarise_errors(np.array([]))["mae_deg"] is None
     with pytest.raises(ValueError, match="1-D"):
         summarise_errors(np.zeros((2, 2)))
+
+
+def test_fractional_thresholds_and_bins_get_distinct_keys():
+    from sacpose.metrics import per_angle_bin, summarise_errors
+    s = summarise_errors(np.array([5.0, 10.0, 20.0]), thresholds_deg=(7.5, 7.0, 15.0))
+    assert s["acc7p5"] == pytest.approx(1 / 3) and s["acc7"] == pytest.approx(1 / 3) and s["acc15"] == pytest.approx(2 / 3)
+    bins = per_angle_bin(np.array([1.0, 2.0, 3.0]), np.array([1.0, 8.0, 16.0]), bin_deg=7.5)
+    assert list(bins) == ["0-7.5", "7.5-15", "15-22.5"]
