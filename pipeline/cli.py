@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from contextlib import contextmanager
 
+from pipeline.config import ParamsError
 from pipeline.params import Params, load_params
 
 
@@ -16,10 +18,18 @@ def stage_parser(description: str) -> argparse.ArgumentParser:
 
 
 def start_stage(parser: argparse.ArgumentParser, argv=None) -> tuple[argparse.Namespace, Params]:
-    """Parse arguments, configure logging and load the validated params."""
+    """Parse arguments, configure logging and load the validated params.
+
+    A params error ends the stage with its one-line message on stderr and exit code 2 (as
+    argparse does for a bad argument), not a traceback.
+    """
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return args, load_params(args.params)
+    try:
+        return args, load_params(args.params)
+    except ParamsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 @contextmanager

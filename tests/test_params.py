@@ -1,5 +1,6 @@
 """The parameter contract: params.yaml -> typed frozen dataclasses, with errors that teach."""
 import dataclasses
+from pathlib import Path
 
 import pytest
 import yaml
@@ -80,3 +81,17 @@ def test_paper_profile_is_valid_and_has_the_papers_settings(repo_root):
     assert (paper.model.image_size, paper.model.embed_dim, paper.model.depth, paper.model.num_heads) == (224, 768, 12, 12)
     assert (paper.train.optimizer, paper.train.lr, paper.train.batch_size, paper.train.epochs) == ("adam", 2e-4, 80, 400)
     assert paper.render.image_size == 512 and paper.render.blender.samples == 128
+
+
+def test_a_stage_with_bad_params_says_so_in_one_line_and_exits_2(tmp_path):
+    import subprocess
+    import sys
+    bad = tmp_path / "params.yaml"
+    bad.write_text("render:\n  backend: blendr\n")
+    result = subprocess.run([sys.executable, "-m", "pipeline.split", "--params", str(bad)], capture_output=True,
+                            text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: render.backend: 'blendr' is not one of "), \
+        result.stderr
+    assert "Traceback" not in result.stderr
