@@ -80,6 +80,7 @@ model:
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
+  svd_gradient_floor: 1.0e-06  # the paper's plain SVD gradient
   points: ray  # the paper's x^Q = normalise([x, y, pseudo-depth])
   match_tau: 0.05  # unused with points=ray
   keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)

@@ -67,6 +67,11 @@ class ModelConfig:
         "correspondence",
         help="3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature")
     confidence: bool = _f(True, help="predict per-keypoint confidence c (False: c = 1, ablation)")
+    # Floor of the singular-value sums in the wSVD backward (H has unit norm; the forward value is
+    # unchanged). With ray points in a narrow cone H is nearly rank one and the in-plane term
+    # 1/(s2 + s3) explodes: at 1e-6, L_rot's gradient norm at initialisation was 70.9 against the
+    # mask loss's 8.8; at 0.05 it is 12.6 (docs/probes.md).
+    svd_gradient_floor: float = _f(0.05, 1e-12, 1.0, "floor of the singular-value sums in the wSVD gradient")
     points: Literal["ray", "object", "match"] = _f(
         "ray", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
                     "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "

@@ -30,11 +30,6 @@ from .geometry import rotation_6d_to_matrix, weighted_svd_rotation
 
 DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
-# Floor of the singular-value sums in the wSVD backward (H has unit norm). The query points lie in
-# a narrow cone about the optical axis, so H is nearly rank one and the in-plane term 1/(s2 + s3)
-# of the gradient is huge: at 1e-6 L_rot's gradient was 35x the mask loss's at initialisation
-# and drowned every other term. 0.05 caps that gain at 20; the value is unchanged.
-SVD_GRADIENT_FLOOR = 0.05
 
 
 def lift_to_query_frame(uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -56,6 +51,7 @@ class CorrespondenceHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence = cfg.pe_freqs, cfg.confidence
+        self.svd_floor = cfg.svd_gradient_floor
         self.object_points = cfg.points == "object"
         if self.object_points:
             self.query_point = Mlp(C, C, 3)  # x^Q regressed: object-centred, query-camera axes
@@ -73,7 +69,7 @@ class CorrespondenceHead(nn.Module):
         out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
         x_r = out[..., :3]  # (B, K, 3) reference frame
         conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=SVD_GRADIENT_FLOOR)  # (B, 3, 3): x_r ~ dR @ x_q
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor)  # (B, 3, 3): x_r ~ dR @ x_q
         return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": depth}
 
 
@@ -112,6 +108,7 @@ class MatchingHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence, self.tau = cfg.pe_freqs, cfg.confidence, cfg.match_tau
+        self.svd_floor = cfg.svd_gradient_floor
         self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
         self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
         self.conf = Mlp(C + 1, C, 1)
@@ -132,7 +129,7 @@ class MatchingHead(nn.Module):
         peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
         conf = torch.sigmoid(self.conf(torch.cat([feats, peak], dim=-1))[..., 0]) if self.confidence \
             else torch.ones_like(x_q[..., 0])
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=SVD_GRADIENT_FLOOR)  # (B, 3, 3)
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor)  # (B, 3, 3)
         return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": x_q[..., 2],
                 "match_logits": logits, "points_ref_own": x_ref}
 

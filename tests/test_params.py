@@ -81,6 +81,13 @@ def test_paper_profile_is_valid_and_has_the_papers_settings(repo_root):
     assert (paper.model.image_size, paper.model.embed_dim, paper.model.depth, paper.model.num_heads) == (224, 768, 12, 12)
     assert (paper.train.optimizer, paper.train.lr, paper.train.batch_size, paper.train.epochs) == ("adam", 2e-4, 80, 400)
     assert paper.render.image_size == 512 and paper.render.blender.samples == 128
+    # the switches the profile exists for: the paper's model, none of the CPU default's additions
+    m, loss = paper.model, paper.loss
+    assert (m.keypoints, m.n_kpt, m.patch_embed, m.canonical_inplane, m.keypoint_encoder, m.points) == \
+        ("learned", 48, "linear", False, False, "ray")
+    assert (m.interaction_depth, m.keypoint_depth, m.correspondence_depth) == (3, 4, 4)
+    assert m.svd_gradient_floor <= 1e-6 and loss.geometry_weight == 0 and loss.match_weight == 0
+    assert (loss.rec_weight, loss.mask_weight, loss.rot_weight, loss.pts_weight, loss.alpha) == (1, 10, 2, 1, 0.3)
 
 
 def test_a_stage_with_bad_params_says_so_in_one_line_and_exits_2(tmp_path):
