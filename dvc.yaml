@@ -18,6 +18,7 @@ stages:
       - data/meshes
       - pipeline/render.py
       - pipeline/views.py
+      - pipeline/executors.py
       - render
     params:
       - render

@@ -21,26 +21,23 @@ import dataclasses
 import hashlib
 import json
 import logging
-import multiprocessing as mp
 import os
 import re
 import time
 import traceback
 from collections import defaultdict
 from dataclasses import dataclass, field
-from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import cv2
 import numpy as np
 import pyarrow as pa
-from tqdm import tqdm
 
 from pipeline.files import sha256_file, write_atomic
 from pipeline.procedural import stable_int
 from pipeline.shards import DEPTH_SCALE
-from render import RenderConfig, make_renderer, sample_cameras, sample_lighting
+from render import RenderConfig, sample_cameras, sample_lighting
 from render.camera import Camera
 
 log = logging.getLogger(__name__)
@@ -70,15 +67,29 @@ class ObjectTask:
     unit_key: str
 
 
-def params_digest(config: RenderConfig) -> str:
-    """Digest of the settings that change pixels (not ``workers``/``blender.threads``; the
-    blender section only when the backend is blender)."""
-    from pipeline.params import section_digest  # not at import: workers need not load the params stack
+# Settings that say where and how fast objects render, not what their pixels are: a change
+# keeps every finished shard (the unit key ignores them).
+EXECUTION_KEYS = ("workers", "executor", "ray_address", "ray_cpus_per_task", "ray_gpus_per_task", "ray_max_retries")
 
-    blender = dataclasses.replace(config.blender, threads=0)
-    if config.backend != "blender":
-        blender = type(config.blender)()
-    return section_digest(dataclasses.replace(config, workers=0, blender=blender))
+
+def params_digest(config: RenderConfig) -> str:
+    """Digest of the settings that change pixels (not the executor's, nor ``blender.threads``;
+    the blender section only when the backend is blender, its ``device`` only for Cycles)."""
+    from pipeline.config import to_mapping  # not at import: workers need not load the params stack
+    from pipeline.params import section_digest
+
+    mapping = to_mapping(config)
+    for key in EXECUTION_KEYS:
+        mapping.pop(key, None)
+    mapping["workers"] = 0  # the key the digest had before the executor settings existed
+    if config.backend == "blender":
+        mapping["blender"]["threads"] = 0
+        if config.blender.engine != "cycles":
+            mapping["blender"].pop("device")
+    else:
+        mapping["blender"] = to_mapping(type(config.blender)())
+        mapping["blender"].pop("device")
+    return section_digest(mapping)
 
 
 def make_tasks(rows: Iterable[dict[str, Any]], config: RenderConfig) -> list[ObjectTask]:
@@ -195,10 +206,15 @@ class ObjectResult:
     views: int = 0
     bytes: int = 0
     timings: dict[str, float] = field(default_factory=dict)
+    worker: str = ""  # which process rendered it ("host:pid"), for logs and the retry test
 
 
-def render_object(renderer, task: ObjectTask, config: RenderConfig, out_dir: Path, load_mesh) -> ObjectResult:
-    """Render, encode and write one object's shard; a failure is a written reject, not an exception."""
+def render_shard(renderer, task: ObjectTask, config: RenderConfig, load_mesh) -> tuple[ObjectResult, bytes | None]:
+    """Render and encode one object: (result, shard bytes), or a rejected result and None.
+
+    Writes nothing, so an executor decides who writes (the pool's workers write their own;
+    the Ray driver writes what its tasks return). A failure is a reject, not an exception.
+    """
     timings: dict[str, float] = {}
     try:
         start = time.perf_counter()
@@ -217,17 +233,30 @@ def render_object(renderer, task: ObjectTask, config: RenderConfig, out_dir: Pat
         table = encode_views(task, cameras, views, config)
         data = shard_bytes(table, task)
         timings["encode"] = time.perf_counter() - start
-        start = time.perf_counter()
-        write_atomic(shard_path(out_dir, task.object_id), data)
-        timings["write"] = time.perf_counter() - start
-        return ObjectResult(task.object_id, "ok", views=table.num_rows, bytes=len(data), timings=timings)
+        return ObjectResult(task.object_id, "ok", views=table.num_rows, bytes=len(data), timings=timings), data
     except _Reject as err:
         reason = str(err)
     except Exception as err:  # noqa: BLE001 - a broken mesh is this object's problem only
         reason = _describe(err)
         log.debug("object %s failed:\n%s", task.object_id, traceback.format_exc())
-    write_reject(out_dir, task, reason)
-    return ObjectResult(task.object_id, "rejected", reason=reason, timings=timings)
+    return ObjectResult(task.object_id, "rejected", reason=reason, timings=timings), None
+
+
+def write_result(out_dir: Path, task: ObjectTask, result: ObjectResult, data: bytes | None) -> None:
+    """Store one object's outcome atomically: its shard, or its reject record."""
+    if result.status == "ok":
+        start = time.perf_counter()
+        write_atomic(shard_path(out_dir, task.object_id), data)
+        result.timings["write"] = time.perf_counter() - start
+    else:
+        write_reject(out_dir, task, result.reason)
+
+
+def render_object(renderer, task: ObjectTask, config: RenderConfig, out_dir: Path, load_mesh) -> ObjectResult:
+    """Render, encode and write one object's shard; a failure is a written reject, not an exception."""
+    result, data = render_shard(renderer, task, config, load_mesh)
+    write_result(out_dir, task, result, data)
+    return result
 
 
 class _Reject(Exception):
@@ -305,70 +334,10 @@ def _alive(pid: int) -> bool:
     return True
 
 
-# --- the worker pool -----------------------------------------------------------------------
-
-def _load_mesh_function():
-    from pipeline.meshsets import load_normalized_mesh
-    return load_normalized_mesh
-
-
-def _worker_threads(workers: int) -> int:
-    return max(1, (os.cpu_count() or 1) // max(1, workers))
-
-
-def _worker_main(conn, config: RenderConfig, out_dir: str, threads: int) -> None:
-    """One render process: a renderer for its whole life, one object per request."""
-    os.environ["LP_NUM_THREADS"] = str(threads)  # llvmpipe (software GL) threads, before GL loads
-    try:
-        if config.backend == "blender":
-            blender = config.blender
-            if blender.threads == 0:
-                blender = dataclasses.replace(blender, threads=threads)
-            renderer = make_renderer(dataclasses.replace(config, blender=blender), isolate=False)
-        else:
-            renderer = make_renderer(config)
-        _warm_up(renderer, config)
-    except Exception as err:  # noqa: BLE001 - the whole stage cannot run: say why
-        conn.send(("fatal", f"{type(err).__name__}: {err}"))
-        return
-    load_mesh = _load_mesh_function()
-    conn.send(("ready", None))
-    try:
-        while True:
-            task = conn.recv()
-            if task is None:
-                break
-            conn.send(("result", render_object(renderer, task, config, Path(out_dir), load_mesh)))
-    except (EOFError, BrokenPipeError, KeyboardInterrupt):
-        pass
-    finally:
-        renderer.close()
-
-
-def _warm_up(renderer, config: RenderConfig) -> None:
-    """Render a tetrahedron once, so shader compilation (slow on llvmpipe) counts as start-up."""
-    import trimesh
-
-    from render.camera import make_camera
-    from render.lighting import DEFAULT_LIGHTING
-
-    mesh = trimesh.creation.icosphere(subdivisions=0, radius=0.5)
-    renderer.render(mesh, [make_camera(np.array([0.0, -2.0, 0.5]), config.image_size, config.hfov_deg)],
-                    DEFAULT_LIGHTING)
-    for key in list(renderer.timings):
-        renderer.timings[key] = 0.0
-
+# --- a run -------------------------------------------------------------------------------
 
 class RenderError(RuntimeError):
-    """The stage cannot render at all (no renderer, every worker failing to start)."""
-
-
-@dataclass
-class _Worker:
-    process: Any
-    conn: Any
-    task: ObjectTask | None = None
-    ready: bool = False
+    """The stage cannot render at all (no renderer, every worker failing to start, no cluster)."""
 
 
 @dataclass
@@ -379,126 +348,37 @@ class RunSummary:
     views: int = 0
     bytes: int = 0
     seconds: float = 0.0
-    startup: float = 0.0  # until the slowest worker was ready (imports, GL context, bpy)
-    workers: int = 0
+    startup: float = 0.0  # pool: until the slowest worker was ready; ray: connecting to (or starting) Ray
+    workers: int = 0  # pool processes, or Ray task slots of the cluster
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     rejects: list[tuple[str, str]] = field(default_factory=list)
+    executor: str = "pool"
+    devices: dict[str, int] = field(default_factory=dict)  # worker device description -> workers using it
 
     @property
     def views_per_second(self) -> float:
         return self.views / self.seconds if self.seconds > 0 else 0.0
 
+    def add(self, result: ObjectResult) -> None:
+        """Count one finished object."""
+        if result.status == "ok":
+            self.rendered += 1
+            self.views += result.views
+            self.bytes += result.bytes
+        else:
+            self.rejected += 1
+            self.rejects.append((result.object_id, result.reason))
+            log.warning("rejected %s: %s", result.object_id, result.reason)
+        for key, value in result.timings.items():
+            self.timings[key] += value
 
-def run_pool(tasks: Sequence[ObjectTask], config: RenderConfig, out_dir: Path, workers: int,
-             progress: bool = True, max_crashes: int = 2) -> RunSummary:
-    """Render ``tasks`` with ``workers`` processes; a worker that dies is replaced and its
-    object retried, then rejected after ``max_crashes`` crashes with the exit status."""
-    summary = RunSummary(workers=workers)
-    if not tasks:
-        return summary
-    context = mp.get_context("spawn")  # GL contexts and bpy do not survive fork
-    threads = _worker_threads(workers)
-    pending = list(reversed(tasks))  # pop() from the end: object-id order
-    crashes: dict[str, int] = defaultdict(int)
-    pool: list[_Worker] = []
 
-    def start_worker() -> _Worker:
-        parent, child = context.Pipe()
-        process = context.Process(target=_worker_main, args=(child, config, str(out_dir), threads),
-                                  name="render-worker", daemon=True)
-        process.start()
-        child.close()
-        worker = _Worker(process, parent)
-        pool.append(worker)
-        return worker
-
-    start = time.perf_counter()
-    for _ in range(min(workers, len(tasks))):
-        start_worker()
-    bar = tqdm(total=len(tasks), desc=f"render ({config.backend})", unit="obj", disable=not progress,
-               dynamic_ncols=True)
-    finished = 0
-    try:
-        while finished < len(tasks):
-            if not pool:
-                raise RenderError("every render worker exited")
-            ready = wait([w.conn for w in pool] + [w.process.sentinel for w in pool])
-            for worker in list(pool):
-                if worker.conn in ready or worker.conn.poll():
-                    try:
-                        kind, payload = worker.conn.recv()
-                    except (EOFError, ConnectionError):
-                        kind, payload = "died", None
-                else:
-                    kind, payload = ("died", None) if worker.process.sentinel in ready else (None, None)
-                if kind is None:
-                    continue
-                if kind == "fatal":
-                    raise RenderError(f"render worker could not start: {payload}")
-                if kind == "died":
-                    worker.process.join(timeout=5)
-                    pool.remove(worker)
-                    code = worker.process.exitcode
-                    if worker.task is None:
-                        if not worker.ready:
-                            raise RenderError(f"render worker died while starting (exit code {code})")
-                    else:
-                        task = worker.task
-                        crashes[task.object_id] += 1
-                        how = f"worker crashed (exit code {code}) while rendering"
-                        log.warning("%s: %s (crash %d of %d)", task.object_id, how, crashes[task.object_id],
-                                    max_crashes)
-                        if crashes[task.object_id] >= max_crashes:
-                            write_reject(out_dir, task, how)
-                            summary.rejected += 1
-                            summary.rejects.append((task.object_id, how))
-                            finished += 1
-                            bar.update(1)
-                        else:
-                            pending.append(task)
-                    if pending:
-                        start_worker()
-                    continue
-                if kind == "ready":
-                    worker.ready = True
-                    summary.startup = max(summary.startup, time.perf_counter() - start)
-                elif kind == "result":
-                    result: ObjectResult = payload
-                    worker.task = None
-                    finished += 1
-                    bar.update(1)
-                    if result.status == "ok":
-                        summary.rendered += 1
-                        summary.views += result.views
-                        summary.bytes += result.bytes
-                    else:
-                        summary.rejected += 1
-                        summary.rejects.append((result.object_id, result.reason))
-                        log.warning("rejected %s: %s", result.object_id, result.reason)
-                    for key, value in result.timings.items():
-                        summary.timings[key] += value
-                    elapsed = time.perf_counter() - start
-                    bar.set_postfix_str(f"{summary.views / elapsed:.1f} views/s", refresh=False)
-                if worker.task is None:
-                    if pending:
-                        worker.task = pending.pop()
-                        worker.conn.send(worker.task)
-                    else:
-                        worker.conn.send(None)
-    finally:
-        bar.close()
-        for worker in pool:
-            try:
-                worker.conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-        for worker in pool:
-            worker.process.join(timeout=30)
-            if worker.process.is_alive():
-                worker.process.kill()
-                worker.process.join()
-    summary.seconds = time.perf_counter() - start
-    return summary
+def __getattr__(name: str):
+    # The executors moved to pipeline.executors; `from pipeline.views import run_pool` still works.
+    if name in ("run_pool", "run_ray"):
+        from pipeline import executors
+        return getattr(executors, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --- manifest ------------------------------------------------------------------------------
@@ -553,11 +433,18 @@ def render_index(rows: Iterable[dict[str, Any]], config: RenderConfig, out_dir: 
     todo = [t for t in mine if t.object_id not in shards and t.object_id not in rejects]
     if workers is None:
         workers = config.workers or len(os.sched_getaffinity(0))
-    workers = max(1, min(workers, len(todo))) if todo else 0
-    log.info("render: %d objects in the index, %d in part %d/%d, %d already done, %d to render with %d %s "
-             "worker(s)", len(tasks), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), workers,
-             config.backend)
-    summary = run_pool(todo, config, out_dir, workers, progress=progress)
+    from pipeline.executors import run_pool, run_ray  # they import this module
+
+    if config.executor == "ray":
+        log.info("render: %d objects in the index, %d in part %d/%d, %d already done, %d to render as Ray tasks "
+                 "(%s)", len(tasks), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), config.backend)
+        summary = run_ray(todo, config, out_dir, local_cpus=workers, progress=progress)
+    else:
+        workers = max(1, min(workers, len(todo))) if todo else 0
+        log.info("render: %d objects in the index, %d in part %d/%d, %d already done, %d to render with %d %s "
+                 "worker(s)", len(tasks), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), workers,
+                 config.backend)
+        summary = run_pool(todo, config, out_dir, workers, progress=progress)
     summary.skipped = len(mine) - len(todo)
     manifest = write_manifest(out_dir, tasks, config)
     return summary, manifest
@@ -569,7 +456,8 @@ def summary_line(summary: RunSummary, backend: str) -> str:
     parts = ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in sorted(summary.timings.items(), key=lambda kv: -kv[1])
                       if busy > 0)
     return (f"render: {summary.rendered} objects ({summary.views} views) in {summary.seconds:.1f} s: "
-            f"{summary.views_per_second:.1f} views/s with {summary.workers} {backend} worker(s) "
+            f"{summary.views_per_second:.1f} views/s with {summary.workers} {backend} "
+            f"{'worker(s)' if summary.executor == 'pool' else 'Ray task slot(s)'} "
             f"(start-up {summary.startup:.1f} s); {summary.rejected} rejected, {summary.skipped} already done"
             + (f"; worker time: {parts}" if parts else ""))
 

@@ -27,6 +27,11 @@ render:
   antialias: true
   save_depth: false  # store 16-bit depth PNGs (millimetres)
   workers: 0  # render processes; 0 = cores
+  executor: pool  # pool: processes on this machine; ray: one Ray task per object (README: Rendering on a Ray cluster)
+  ray_address: null  # ray: null starts a local Ray; auto or HOST:PORT joins a cluster
+  ray_cpus_per_task: 1.0  # Ray CPUs per object task
+  ray_gpus_per_task: 0.0  # Ray GPUs per object task (Cycles on GPUs)
+  ray_max_retries: 3  # retries of a task whose worker died
   seed: 0
   max_faces: 1000000  # objects above are rejected
   png_compression: 1  # cv2 PNG level
@@ -36,6 +41,7 @@ render:
     denoise: false  # Cycles OpenImageDenoise
     max_bounces: 4  # Cycles light bounces
     threads: 0
+    device: auto  # Cycles: auto (a GPU Blender sees, else CPU), cpu, cuda, optix, hip
 
 split:
   seed: 0

@@ -35,6 +35,9 @@ class BlenderConfig:
     # Threads of one Blender process; 0 = Blender's choice (all cores). The render stage
     # sets 1 per worker when it runs several workers.
     threads: int = field(default=0, metadata={"min": 0, "max": 1024})
+    # Where Cycles traces rays. auto: the first GPU kind Blender sees (OptiX, then CUDA, then
+    # HIP), else the CPU; a named GPU kind that Blender does not see is an error.
+    device: Literal["auto", "cpu", "cuda", "optix", "hip"] = "auto"
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,18 @@ class RenderConfig:
     antialias: bool = field(default=False, metadata={"help": "multisampled edges (slower on CPU GL)"})
     save_depth: bool = field(default=False, metadata={"help": "store 16-bit depth PNGs (millimetres)"})
     workers: int = field(default=0, metadata={"min": 0, "max": 256, "help": "render processes; 0 = cores"})
+    # Who runs the per-object work: `pool`, this machine's processes (`workers` of them), or
+    # `ray`, one Ray task per object on a Ray cluster. Neither changes a pixel.
+    executor: Literal["pool", "ray"] = "pool"
+    # ray: None starts a local Ray on this machine (`workers` CPUs; 0 = cores); "auto" joins
+    # the cluster this machine is part of; "HOST:PORT" or "ray://HOST:PORT" joins that one.
+    ray_address: Optional[str] = None
+    ray_cpus_per_task: float = field(default=1.0, metadata={"min": 0.01, "max": 1024.0,
+                                                            "help": "Ray CPUs per object task"})
+    ray_gpus_per_task: float = field(default=0.0, metadata={"min": 0.0, "max": 64.0,
+                                                            "help": "Ray GPUs per object task (Cycles on GPUs)"})
+    ray_max_retries: int = field(default=3, metadata={"min": 0, "max": 100,
+                                                      "help": "retries of a task whose worker died"})
     seed: int = field(default=0, metadata={"min": 0})
     max_faces: int = field(default=1_000_000, metadata={"min": 1, "help": "objects above are rejected"})
     png_compression: int = field(default=1, metadata={"min": 0, "max": 9, "help": "cv2 PNG level"})
