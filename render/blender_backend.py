@@ -24,6 +24,7 @@ long-lived process does not grow per object.
 from __future__ import annotations
 
 import contextlib
+import logging
 import multiprocessing as mp
 import os
 import shutil
@@ -41,6 +42,8 @@ from render.base import MeshData, View, check_cameras, mesh_data
 from render.camera import Camera
 from render.egl import require_egl
 from render.lighting import Lighting
+
+log = logging.getLogger(__name__)
 
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 SENSOR_WIDTH_MM = 32.0
@@ -164,6 +167,40 @@ def _silenced(fd: int):
         os.close(devnull)
 
 
+# --- Cycles devices -----------------------------------------------------------------------
+
+GPU_KINDS = {"optix": "OPTIX", "cuda": "CUDA", "hip": "HIP"}  # render.blender.device -> Cycles' name
+AUTO_ORDER = ("optix", "cuda", "hip")  # OptiX first: on NVIDIA cards it is the faster of the two
+
+
+def choose_cycles_device(preferences, wanted: str) -> tuple[str, str]:
+    """Pick Cycles' device: (``scene.cycles.device`` value, a description to log).
+
+    ``preferences`` is the Cycles add-on's preferences (``compute_device_type``,
+    ``refresh_devices()``, ``devices`` with ``name``, ``type``, ``use``). ``auto`` takes the
+    first GPU kind of :data:`AUTO_ORDER` that Blender sees, else the CPU; a named GPU kind
+    that Blender does not see raises RuntimeError saying what it does see.
+    """
+    if wanted == "cpu":
+        return "CPU", "CPU (render.blender.device: cpu)"
+    seen: dict[str, list[str]] = {}
+    for name in (AUTO_ORDER if wanted == "auto" else (wanted,)):
+        kind = GPU_KINDS[name]
+        preferences.compute_device_type = kind
+        preferences.refresh_devices()
+        gpus = [d for d in preferences.devices if d.type == kind]
+        seen[kind] = [d.name for d in gpus]
+        if gpus:
+            for device in preferences.devices:
+                device.use = device.type == kind  # every GPU of that kind, not the CPU beside them
+            return "GPU", f"{kind} ({', '.join(d.name for d in gpus)})"
+    preferences.compute_device_type = "NONE"
+    if wanted != "auto":
+        raise RuntimeError(f"render.blender.device: {wanted!r} requested but Blender sees no {GPU_KINDS[wanted]} "
+                           f"device (no driver, no GPU, or none visible to this process); use 'auto' or 'cpu'")
+    return "CPU", "CPU (Blender sees no " + ", ".join(seen) + " device)"
+
+
 # --- the bpy side -------------------------------------------------------------------------
 
 class BpyScene:
@@ -181,6 +218,7 @@ class BpyScene:
         self.tmpdir = tempfile.mkdtemp(prefix="sacpose-blender-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
         self.timings: dict[str, float] = defaultdict(float)
         self._first_render = True
+        self.device = ""  # Cycles: which device traces rays (logged by the caller)
         scene = bpy.context.scene
         self.scene = scene
         size = config.image_size
@@ -226,7 +264,9 @@ class BpyScene:
         else:
             render.engine = "CYCLES"
             cycles = scene.cycles
-            cycles.device = "CPU"
+            preferences = bpy.context.preferences.addons["cycles"].preferences
+            with _silenced(2):  # Cycles warns on stderr for every GPU library it does not find
+                cycles.device, self.device = choose_cycles_device(preferences, config.blender.device)
             cycles.samples = config.blender.samples
             cycles.use_adaptive_sampling = False
             cycles.use_denoising = bool(config.blender.denoise)
@@ -384,7 +424,7 @@ def _serve(conn, config) -> None:
     except BaseException as err:  # noqa: BLE001 - report any start-up failure to the parent
         conn.send(("error", f"{type(err).__name__}: {err}", traceback.format_exc()))
         return
-    conn.send(("ready", None, None))
+    conn.send(("ready", scene.device, None))
     try:
         while True:
             message = conn.recv()
@@ -419,9 +459,11 @@ class BlenderRenderer:
         self.timings: dict[str, float] = defaultdict(float)
         if config.blender.engine == "workbench":
             require_egl("Blender Workbench")  # before any process could segfault on it
+        self.device = ""
         if not isolate:
             self._scene = BpyScene(config)
             self.timings = self._scene.timings
+            self.device = self._scene.device
             return
         context = mp.get_context("spawn")
         self._conn, child = context.Pipe()
@@ -433,6 +475,9 @@ class BlenderRenderer:
         if kind == "error":
             self.close()
             raise RuntimeError(f"Blender worker failed to start: {message}\n{trace}")
+        self.device = message
+        if self.device:
+            log.info("Cycles device: %s", self.device)
 
     def _receive(self, what: str):
         try:

@@ -27,7 +27,7 @@ class BlenderConfig:
     """Settings used only by ``backend: blender``."""
 
     # workbench: Blender's fast rasteriser (studio lighting, needs EGL);
-    # cycles: path tracing on the CPU (scene lights, slow, physically based).
+    # cycles: path tracing (scene lights, physically based) on `device`, slow on a CPU.
     engine: Literal["workbench", "cycles"] = "workbench"
     samples: int = field(default=16, metadata={"min": 1, "max": 4096, "help": "Cycles samples per pixel"})
     denoise: bool = field(default=False, metadata={"help": "Cycles OpenImageDenoise"})
