@@ -325,9 +325,9 @@ def run_ray(tasks: Sequence[ObjectTask], config: RenderConfig, out_dir: Path, lo
     workers_seen: set[str] = set()
     try:
         summary.workers = cluster_slots(config)
-        remote = ray.remote(render_task).options(num_cpus=config.ray_cpus_per_task,
-                                                 num_gpus=config.ray_gpus_per_task,
-                                                 max_retries=config.ray_max_retries, retry_exceptions=False)
+        remote = ray.remote(render_task)
+        options = {"num_cpus": config.ray_cpus_per_task, "num_gpus": config.ray_gpus_per_task,
+                   "max_retries": config.ray_max_retries, "retry_exceptions": False}
         config_ref = ray.put(config)
         queue = list(reversed(tasks))  # pop() from the end: object-id order
         limit = max(4, 2 * summary.workers)  # enough queued to keep every slot busy, not the whole set
@@ -335,7 +335,7 @@ def run_ray(tasks: Sequence[ObjectTask], config: RenderConfig, out_dir: Path, lo
         def submit() -> None:
             task = queue.pop()
             # The task's name is the object: `ray list tasks`, the dashboard and the process title show it.
-            in_flight[remote.options(name=f"render:{task.object_id}").remote(config_ref, task)] = task
+            in_flight[remote.options(name=f"render:{task.object_id}", **options).remote(config_ref, task)] = task
 
         while queue and len(in_flight) < limit:
             submit()
