@@ -8,9 +8,11 @@ and the epoch it finished, and epoch ``e``'s sample order and augmentations deri
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
+import socket
 import time
 from pathlib import Path
 from typing import Callable, Iterable
@@ -34,10 +36,16 @@ class NonFiniteLoss(RuntimeError):
 # --- environment ---------------------------------------------------------------------------
 
 def resolve_device(name: str) -> torch.device:
+    """``auto``/``cuda``/``cpu`` -> a device; under torchrun a GPU process takes GPU ``LOCAL_RANK``
+    of its node (``--nproc_per_node G`` puts G processes on G GPUs, not all on GPU 0)."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("train.device: 'cuda' requested but torch.cuda.is_available() is False")
+    if name == "cuda" and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+        return device
     return torch.device(name)
 
 
@@ -47,6 +55,32 @@ def distributed_context() -> tuple[int, int]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
     return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """sha256 of every parameter and buffer, by name: equal digests mean bit-identical weights."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def check_replicas_identical(model: torch.nn.Module) -> str:
+    """Under DDP, compare every rank's weights digest; raise when any rank differs. The digest."""
+    digest = weights_digest(model)
+    rank, world = distributed_context()
+    if world == 1:
+        return digest
+    digests: list[str] = [""] * world
+    dist.all_gather_object(digests, digest)
+    log.info("rank %d of %d (%s): weights sha256 %s", rank, world, socket.gethostname(), digest)
+    if len(set(digests)) != 1:
+        raise RuntimeError("DDP replicas diverged: weights sha256 per rank " +
+                           ", ".join(f"{r}: {d[:12]}" for r, d in enumerate(digests)))
+    if rank == 0:
+        log.info("weights identical on all %d ranks", world)
+    return digest
 
 
 def seed_everything(seed: int, deterministic: bool) -> None:
@@ -258,4 +292,6 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
         if world > 1:
             dist.barrier()
     bar.close()
+    if world > 1:
+        check_replicas_identical(model)  # cheap, and a silent desync would waste a whole run
     return model
