@@ -18,6 +18,15 @@ categories appear, with each backend in one run:
 The baseline, measured in the same run, is pyrender as it comes (4x MSAA framebuffer,
 ``antialias: true``); ratios compare every case with it. Also writes a contact sheet of the
 pyrender pool's views and masks.
+
+``ray_vs_pool``: the pyrender case's objects rendered by ``render.executor: ray`` on a local
+Ray cluster of one CPU per core, against the pool on the same objects in the same process
+(pool, Ray with fresh workers, Ray with warm workers, pool again; the pool's number is the
+mean of its two runs). Ray's ``views_per_s`` counts from the first task submitted, its
+workers' start-up included as the pool's is; the cluster's own start is reported apart
+(``cluster_start_s``, once per cluster's life). Ray binds to the machine's interfaces, so
+this part runs in a loopback-only network namespace (``unshare -n``, root); elsewhere it is
+skipped with the reason. ``--ray-only`` measures just this.
 """
 from __future__ import annotations
 
@@ -94,12 +103,90 @@ def pool(config: RenderConfig, rows, workers: int, out: Path) -> dict:
             "bytes_per_view": round(manifest["bytes"] / max(manifest["rows"], 1), 1)}
 
 
+def ray_child(spec_path: str, out_path: str) -> int:
+    """Inside the namespace: pool and Ray on the same objects, alternating; JSON to ``out_path``."""
+    import ray
+
+    spec = json.loads(Path(spec_path).read_text())
+    rows, workers, scratch = spec["rows"], spec["workers"], Path(spec["scratch"])
+    config = RenderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec["config"].items()})
+    ray_config = dataclasses.replace(config, executor="ray")
+    runs = {"pool_first": pool(config, rows, workers, scratch / "pool_first")}
+    start = time.perf_counter()
+    ray.init(num_cpus=workers, include_dashboard=False)
+    cluster_start = time.perf_counter() - start
+    try:
+        runs["ray_fresh_workers"] = pool(ray_config, rows, workers, scratch / "ray_fresh")
+        runs["ray_warm_workers"] = pool(ray_config, rows, workers, scratch / "ray_warm")
+    finally:
+        ray.shutdown()
+    runs["pool_second"] = pool(config, rows, workers, scratch / "pool_second")
+    same = {name: sorted(p.name for p in (scratch / name).glob("views-*.arrow")) for name in
+            ("pool_first", "ray_fresh", "ray_warm", "pool_second")}
+    from pipeline.files import sha256_file
+    digests = {name: [sha256_file(scratch / name / f) for f in files] for name, files in same.items()}
+    pool_rate = (runs["pool_first"]["views_per_s"] + runs["pool_second"]["views_per_s"]) / 2
+    views = runs["ray_fresh_workers"]["views"]
+    with_start = views / (runs["ray_fresh_workers"]["seconds"] + cluster_start)
+    result = {"objects": len({r["object_id"] for r in rows}), "cpus": workers, "cluster_start_s": round(cluster_start, 3),
+              "runs": runs, "pool_views_per_s": round(pool_rate, 2),
+              "ratio_ray_to_pool": round(runs["ray_fresh_workers"]["views_per_s"] / pool_rate, 3),
+              "ratio_ray_warm_workers_to_pool": round(runs["ray_warm_workers"]["views_per_s"] / pool_rate, 3),
+              "ratio_ray_with_cluster_start_to_pool": round(with_start / pool_rate, 3),
+              "target_ratio": 0.9, "shards_identical": len(set(map(tuple, digests.values()))) == 1}
+    result["met"] = result["ratio_ray_to_pool"] >= result["target_ratio"]
+    Path(out_path).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def ray_against_pool(config: RenderConfig, rows, workers: int, scratch: Path) -> dict:
+    """Run :func:`ray_child` in a loopback-only network namespace; its JSON, or why it was skipped."""
+    import subprocess
+
+    from pipeline.config import to_mapping
+    from tests.netns import environment, loopback_only_problem, wrap
+
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return {"skipped": "ray is not installed (pip install -c constraints.txt -e '.[ray]')"}
+    problem = loopback_only_problem()
+    if problem:
+        return {"skipped": problem}
+    scratch.mkdir(parents=True, exist_ok=True)
+    spec = {"rows": rows, "workers": workers, "scratch": str(scratch), "config": to_mapping(config)}
+    spec["config"].pop("blender")  # pyrender only
+    (scratch / "spec.json").write_text(json.dumps(spec, default=str))
+    out = scratch / "ray.json"
+    done = subprocess.run(wrap([sys.executable, str(Path(__file__).resolve()), "--ray-child", str(scratch / "spec.json"),
+                                str(out)]), env=environment(), capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"ray benchmark failed:\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}")
+    return json.loads(out.read_text())
+
+
+def print_ray(result: dict) -> None:
+    if "skipped" in result:
+        print(f"   ray vs pool: skipped ({result['skipped']})")
+        return
+    runs = result["runs"]
+    print(f"   ray vs pool on {result['objects']} objects, {result['cpus']} CPUs: pool {result['pool_views_per_s']} "
+          f"views/s, ray {runs['ray_fresh_workers']['views_per_s']} (warm workers "
+          f"{runs['ray_warm_workers']['views_per_s']}); ratio {result['ratio_ray_to_pool']} "
+          f"(target >= {result['target_ratio']}), cluster start {result['cluster_start_s']} s, "
+          f"shards identical: {result['shards_identical']}", flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", type=int, default=48, help="pool objects for pyrender (fewer for Blender)")
     parser.add_argument("--out", type=Path, default=ROOT / "metrics" / "bench_render.json")
     parser.add_argument("--sheet", type=Path, default=ROOT / "metrics" / "render_contact_sheet.png")
+    parser.add_argument("--ray-only", action="store_true", help="only the ray_vs_pool comparison")
+    parser.add_argument("--ray-child", nargs=2, metavar=("SPEC", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.ray_child:
+        return ray_child(*args.ray_child)
     workers = len(os.sched_getaffinity(0))
     results: dict = {"image_size": RenderConfig().image_size, "views_per_object": RenderConfig().views_per_object,
                      "cpu_cores": workers, "load_average_at_start": list(os.getloadavg()), "cases": {}}
@@ -111,6 +198,11 @@ def main(argv=None) -> int:
             chosen = select_part(tasks, (0, max(1, len(tasks) // count)))[:count]
             ids = {t.object_id for t in chosen}
             subset = [r for r in rows if r["object_id"] in ids]
+            if name == "pyrender":
+                results["ray_vs_pool"] = ray_against_pool(config, subset, workers, scratch / "ray")
+                print_ray(results["ray_vs_pool"])
+            if args.ray_only:
+                continue
             print(f"== {name}: {len(chosen)} objects", flush=True)
             case = {"objects": len(chosen),
                     "per_process": per_process(config, chosen[:single], scratch / name),
@@ -122,6 +214,12 @@ def main(argv=None) -> int:
                   flush=True)
             if name == "pyrender":
                 print(f"   contact sheet: {contact_sheet_from_views(scratch / name / 'pool', args.sheet)}")
+    if args.ray_only:
+        results["load_average_at_end"] = list(os.getloadavg())
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(args.out, (json.dumps(results, indent=1) + "\n").encode())
+        print(f"wrote {args.out}")
+        return 0
     baseline = results["cases"]["pyrender-msaa-baseline"]
     results["baseline"] = "pyrender-msaa-baseline"
     for name, case in results["cases"].items():

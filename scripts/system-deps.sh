@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # Install the Debian packages the renderers need, only when some are missing.
 # pyrender needs EGL + Mesa's software rasteriser; bpy needs X11/GL client libraries even
-# headless (without EGL its Workbench engine segfaults instead of raising).
+# headless (without EGL its Workbench engine segfaults instead of raising). The Ray and
+# multi-node tests run their clusters in a loopback-only network namespace: unshare
+# (util-linux) and ip (iproute2).
 set -euo pipefail
 packages=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
-          libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxcb1 libsm6 libxxf86vm1)
+          libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxcb1 libsm6 libxxf86vm1
+          util-linux iproute2)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

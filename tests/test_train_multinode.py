@@ -4,7 +4,7 @@ Each "node" is a folder of its own with its own copy of ``data/shards`` (what ``
 data/shards`` gives a real node) and its own torchrun agent; both agents meet at the
 rendezvous endpoint 127.0.0.1:29400 inside a loopback-only network namespace, exactly as
 two machines would meet at HOST:PORT. After a few DDP steps of a tiny model every rank
-logs its weights' sha256; they must agree with each other and with the model node 0 saved.
+logs its weights' sha256; they must agree with each other and with the model rank 0 saved.
 """
 from __future__ import annotations
 
@@ -61,9 +61,9 @@ def test_two_nodes_through_c10d_end_with_identical_weights(tmp_path):
     assert set(digests) == {0, 1}, logs  # one rank on each node
     assert digests[0] == digests[1]
     assert "weights identical on all 2 ranks" in "".join(logs)
-    saved = torch.load(nodes[0] / "models" / "sacpose.pt", weights_only=False)["model"]
+    written = [node / "models" / "sacpose.pt" for node in nodes if (node / "models" / "sacpose.pt").exists()]
+    assert len(written) == 1  # only rank 0 writes the model, on whichever node the rendezvous made rank 0
     model = build_model(load_params(nodes[0] / "params.yaml"))
     initial = weights_digest(model)
-    model.load_state_dict(saved)
-    assert weights_digest(model) == digests[0] != initial  # it trained, and node 0 saved those weights
-    assert not (nodes[1] / "models" / "sacpose.pt").exists()  # only rank 0 writes the model
+    model.load_state_dict(torch.load(written[0], weights_only=False)["model"])
+    assert weights_digest(model) == digests[0] != initial  # it trained, and rank 0 saved those weights
