@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from render import BlenderConfig, RenderConfig, make_renderer
+from render import BlenderConfig, RenderConfig
 from render.blender_backend import choose_cycles_device
 
 # Blender finds a GPU through its driver's library; without the device node there is none.
@@ -53,12 +53,22 @@ def test_auto_without_a_gpu_is_the_cpu_and_a_named_kind_is_an_error():
 
 
 @pytest.mark.skipif(HAS_GPU, reason="this machine has a GPU: auto would take it")
-def test_real_blender_auto_picks_the_cpu_here_and_says_so(caplog):
-    config = RenderConfig(image_size=16, backend="blender", blender=BlenderConfig(engine="cycles", samples=1))
-    with caplog.at_level(logging.INFO, logger="render.blender_backend"):
-        with make_renderer(config) as renderer:
-            assert renderer.device.startswith("CPU (Blender sees no ")
-    assert any(r.getMessage().startswith("Cycles device: CPU") for r in caplog.records)
+def test_real_blender_auto_renders_on_the_cpu_here_and_the_stage_says_so(tmp_path, caplog):
+    import trimesh
+
+    from pipeline.views import render_index
+
+    mesh = tmp_path / "box.glb"
+    mesh.write_bytes(trimesh.creation.box(extents=(1.0, 0.5, 0.3)).export(file_type="glb"))
+    config = RenderConfig(image_size=16, views_per_object=1, backend="blender",
+                          blender=BlenderConfig(engine="cycles", samples=1))
+    rows = [{"object_id": "box", "category": "c", "mesh_path": str(mesh), "status": "ok"}]
+    with caplog.at_level(logging.INFO, logger="pipeline"):
+        summary, _ = render_index(rows, config, tmp_path / "views", workers=1, progress=False)
+    assert summary.rendered == 1
+    assert summary.devices == {"CPU (Blender sees no OPTIX, CUDA, HIP device)": 1}
+    assert any(r.getMessage().startswith("render device: CPU (Blender sees no OPTIX, CUDA, HIP device)")
+               for r in caplog.records)
 
 
 @pytest.mark.skipif(HAS_GPU, reason="this machine has a GPU")
