@@ -10,7 +10,8 @@ index, the params file and the output folders; REPORT receives what the test che
 2. on one cluster this script starts (2 CPUs), shared by the rest:
    ``killed``: the set again while a thread SIGKILLs the first Ray worker seen running
    an object task (its process title is ``ray::render:<object_id>``);
-   ``part``: ``--part 1/2`` of the set.
+   ``part``: ``--part 1/2`` of the set;
+   ``cuda_error``: Cycles asked for CUDA on a machine without a GPU (the run must fail).
 
 Every shard or reject the driver writes is recorded (object, status, worker "ip:pid"):
 the driver is the only writer, so that list is every write of the run.
@@ -33,7 +34,8 @@ import pyarrow.parquet as pq  # noqa: E402
 
 from pipeline import executors  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
-from pipeline.views import render_index  # noqa: E402
+from pipeline.views import RenderError, render_index  # noqa: E402
+from render import BlenderConfig  # noqa: E402
 
 WRITES: list[tuple[str, str, str]] = []
 _write_result = executors.write_result
@@ -111,6 +113,12 @@ def main(spec_path: str, report_path: str) -> int:
         killer.join()
         report["kill"] = kill
         run("part", rows, config, Path(spec["part"]), report, part=(1, 2))
+        cuda = dataclasses.replace(config, backend="blender", blender=BlenderConfig(engine="cycles", samples=1,
+                                                                                  device="cuda"))
+        try:  # last: the failed run cancels its other tasks
+            render_index(rows[:2], cuda, Path(spec["cuda"]), progress=False)
+        except RenderError as err:
+            report["cuda_error"] = str(err)
     finally:
         ray.shutdown()
     report["messages"] = messages.lines

@@ -35,7 +35,7 @@ def ray_runs(tmp_path_factory):
     config = load_params(params).render
     pool_summary, pool_manifest = render_index(index_rows(index), config, base / "pool", workers=2, progress=False)
     spec = {"index": str(index), "params": str(params),
-            **{name: str(base / name) for name in ("started", "killed", "part")}}
+            **{name: str(base / name) for name in ("started", "killed", "part", "cuda")}}
     (base / "spec.json").write_text(json.dumps(spec))
     command = netns.wrap([sys.executable, str(Path(__file__).with_name("ray_cluster_run.py")),
                           str(base / "spec.json"), str(base / "report.json")])
@@ -99,3 +99,11 @@ def test_ray_rerun_of_a_finished_folder_renders_nothing_without_a_cluster(ray_ru
     config = dataclasses.replace(ray_runs["config"], executor="ray", ray_address="127.0.0.1:1")  # never contacted
     summary, manifest = render_index(index_rows(ray_runs["index"]), config, tmp_path / "again", progress=False)
     assert (summary.rendered, summary.skipped) == (0, OBJECTS) and manifest == ray_runs["pool_manifest"]
+
+
+@pytest.mark.skipif(any(Path(p).exists() for p in ("/dev/nvidia0", "/dev/kfd")), reason="this machine has a GPU")
+def test_a_renderer_that_cannot_start_in_a_ray_task_fails_the_run_clearly(ray_runs):
+    error = ray_runs["report"].get("cuda_error", "")
+    assert error.startswith("render worker could not start: RuntimeError: render.blender.device: 'cuda' "
+                            "requested but Blender sees no CUDA device"), error
+    assert not list((ray_runs["base"] / "cuda").glob("views-*.arrow"))

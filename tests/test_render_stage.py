@@ -272,3 +272,14 @@ def test_contact_sheet_shows_views_beside_masks(tiny, tmp_path):
     path = contact_sheet_from_views(tiny["reference"], tmp_path / "sheet.png", objects=3, views=2)
     sheet = cv2.imread(str(path))
     assert sheet is not None and sheet.shape[0] > 3 * 128 and sheet.shape[1] > 4 * 128
+
+
+def test_the_pool_keeps_its_import_path_and_signature():
+    import inspect
+
+    from pipeline import executors
+    from pipeline.views import run_pool
+
+    assert run_pool is executors.run_pool
+    assert list(inspect.signature(run_pool).parameters) == ["tasks", "config", "out_dir", "workers", "progress",
+                                                            "max_crashes"]
