@@ -44,7 +44,7 @@ def test_two_nodes_through_c10d_end_with_identical_weights(tmp_path):
     from sacpose.training import weights_digest
 
     nodes = [tmp_path / "node0", tmp_path / "node1"]
-    build_packed(nodes[0] / "data", size=48)
+    build_packed(nodes[0] / "data", size=48, depth=True)  # as render.save_depth: true writes them
     shutil.copytree(nodes[0] / "data", nodes[1] / "data")  # every node pulls the same shards
     for node in nodes:
         (node / "params.yaml").write_text(yaml.safe_dump(TINY))
