@@ -7,7 +7,9 @@ Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` an
 ``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). Rerunning renders only
 objects without a valid shard; ``--part I/N`` renders every N-th object from the I-th, and
 folders of different parts merge by copying them together and running the stage once more
-(it renders nothing and rewrites the manifest).
+(it renders nothing and rewrites the manifest). ``render.executor`` says who renders: this
+machine's processes (``pool``) or one Ray task per object on a Ray cluster (``ray``, see
+:mod:`pipeline.executors`); the outputs are the same bytes either way.
 """
 from __future__ import annotations
 
