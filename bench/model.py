@@ -28,19 +28,28 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from dataclasses import replace  # noqa: E402
+
+from pipeline.params import load_params  # noqa: E402
 from sacpose import SACPose, model_preset, random_rotations  # noqa: E402
 
 ABLATIONS = {"": {}, "+keypoints=dense": dict(keypoints="dense"),
              "+regression=dense": dict(regression="dense"), "+regression=global": dict(regression="global")}
 PAPER_GMACS = {16: 48.52, 32: 49.28, 48: 50.05, 64: 50.82}
 BASELINE = "default"
+PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 
 
-def make_batch(B: int, S: int) -> dict[str, torch.Tensor]:
+def make_batch(B: int, S: int, grid: int = 0) -> dict[str, torch.Tensor]:
+    """Random pairs in the loader's contract; with ``grid``, per-patch surface points for L_geo too."""
     g = torch.Generator().manual_seed(0)
-    return {"query": torch.rand(B, 3, S, S, generator=g), "ref": torch.rand(B, 3, S, S, generator=g),
-            "query_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(),
-            "ref_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(), "dR": random_rotations(B, g)}
+    batch = {"query": torch.rand(B, 3, S, S, generator=g), "ref": torch.rand(B, 3, S, S, generator=g),
+             "query_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(),
+             "ref_mask": (torch.rand(B, 1, S, S, generator=g) > 0.5).float(), "dR": random_rotations(B, g)}
+    for side in ("query", "ref") if grid else ():
+        batch[f"{side}_points"] = torch.rand(B, grid * grid, 3, generator=g) - 0.5
+        batch[f"{side}_points_weight"] = (torch.rand(B, grid * grid, generator=g) > 0.4).float()
+    return batch
 
 
 def count_macs(fn) -> float:
@@ -52,12 +61,14 @@ def count_macs(fn) -> float:
 class Subject:
     """One variant under measurement: its model, a one-pair input and a training batch."""
 
-    def __init__(self, preset: str, overrides: dict, train_batch: int, infer_calls: int, train_calls: int):
+    def __init__(self, preset: str, overrides: dict, train_batch: int, infer_calls: int, train_calls: int,
+                 model: SACPose | None = None):
         self.preset, self.overrides, self.train_batch = preset, overrides, train_batch
         self.infer_calls, self.train_calls = infer_calls, train_calls
-        self.model = SACPose(model_preset(preset, **overrides))
+        self.model = model if model is not None else SACPose(model_preset(preset, **overrides))
         S = self.model.cfg.image_size
-        self.one, self.batch = make_batch(1, S), make_batch(train_batch, S)
+        grid = self.model.cfg.grid_size if self.model.needs_surface_points else 0
+        self.one, self.batch = make_batch(1, S), make_batch(train_batch, S, grid)
         self.latency_s: list[float] = []
         self.step_s: list[float] = []
 
@@ -119,6 +130,13 @@ def main() -> None:
     plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
     subjects = {preset + suffix: Subject(preset, kw, *plan)
                 for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
+    # What `make repro` trains (params.yaml), and the same model with the paper's ray points and
+    # without the depth-supervised losses (the previous CPU default).
+    params = load_params(PARAMS)
+    subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
+    subjects["params.yaml+points=ray"] = Subject(
+        "params.yaml", {"points": "ray"}, *plans["default"],
+        model=SACPose(replace(params.model, points="ray"), replace(params.loss, geometry_weight=0.0, match_weight=0.0)))
     for r in range(args.rounds):  # interleaved, so load from other processes hits every variant alike
         for name, subject in subjects.items():
             subject.time_round()

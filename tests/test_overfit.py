@@ -2,8 +2,9 @@
 
 8 fixed pairs of a small pyrender render of a coloured, asymmetric object (cameras from
 `render.sample_cameras`, R world-to-camera OpenCV, dR = R_ref @ R_query^T), cropped around the
-mask and resized as the loader does (`sacpose.preprocess.prepare_view`); the model of
-params.yaml trains for at most 300 CPU steps and must bring the pairs' mean rotation error (eval
+mask and resized as the loader does (`sacpose.preprocess.prepare_view`), with each patch's surface
+point from the rendered depth (`patch_surface_points`, for L_geo and L_match); the model of
+params.yaml (dense keypoints, and again with learned ones) trains for at most 300 CPU steps and must bring the pairs' mean rotation error (eval
 mode, `predict_rotation`, query side only) below 10 degrees.
 
 What an inconsistency does here (checked by patching the code once, not kept as tests):
@@ -30,7 +31,7 @@ import trimesh
 
 from pipeline.params import load_params
 from sacpose import SACPose, angular_error_deg
-from sacpose.preprocess import prepare_view
+from sacpose.preprocess import patch_surface_points, prepare_view
 
 render = pytest.importorskip("render")
 
@@ -58,10 +59,11 @@ def asymmetric_object() -> trimesh.Trimesh:
     return mesh
 
 
-def fixed_pairs() -> dict[str, torch.Tensor]:
-    """The loader's batch contract for N_PAIRS ordered pairs under 90 degrees."""
+def fixed_pairs(grid: int = IMAGE_SIZE // 16) -> dict[str, torch.Tensor]:
+    """The loader's batch contract for N_PAIRS ordered pairs under 90 degrees, with the per-patch
+    surface points of a ``grid`` x ``grid`` model (from the rendered depth) for L_geo and L_match."""
     rng = np.random.default_rng([0, 5])
-    cfg = render.RenderConfig(image_size=RENDER_SIZE)
+    cfg = render.RenderConfig(image_size=RENDER_SIZE, save_depth=True)
     cameras = render.sample_cameras(rng, 16, RENDER_SIZE, cfg.hfov_deg, cfg.radius_range)
     # No skip without a renderer: `make test` installs EGL, so its absence is a failure.
     with render.make_renderer(cfg) as renderer:
@@ -71,7 +73,9 @@ def fixed_pairs() -> dict[str, torch.Tensor]:
                   and np.degrees(np.arccos(np.clip((np.trace(R[j] @ R[i].T) - 1) / 2, -1, 1))) < 90]
     pairs = [candidates[k] for k in rng.choice(len(candidates), N_PAIRS, replace=False)]
 
-    crops = [prepare_view(np.dstack([v.rgb, v.mask.astype(np.uint8) * 255]), IMAGE_SIZE)[:2] for v in views]
+    crops = [prepare_view(np.dstack([v.rgb, v.mask.astype(np.uint8) * 255]), IMAGE_SIZE) for v in views]
+    surface = [patch_surface_points(v.depth, (0.0, 0.0), c.K, c.R, c.position, crop[2], 0.0, IMAGE_SIZE, grid)
+               for v, c, crop in zip(views, cameras, crops)]
 
     def images(idx):
         return torch.stack([crops[k][0] for k in idx])  # (8, 3, S, S) in [0, 1]
@@ -79,9 +83,14 @@ def fixed_pairs() -> dict[str, torch.Tensor]:
     def masks(idx):
         return torch.stack([crops[k][1] for k in idx])  # (8, 1, S, S) in {0, 1}
 
+    def points(idx, part):
+        return torch.from_numpy(np.stack([surface[k][part] for k in idx]))  # (8, G^2, 3) or (8, G^2)
+
     q, r = [i for i, _ in pairs], [j for _, j in pairs]
     return {"query": images(q), "ref": images(r), "query_mask": masks(q), "ref_mask": masks(r),
-            "dR": torch.tensor(np.stack([R[j] @ R[i].T for i, j in pairs]), dtype=torch.float32)}
+            "dR": torch.tensor(np.stack([R[j] @ R[i].T for i, j in pairs]), dtype=torch.float32),
+            "query_points": points(q, 0), "query_points_weight": points(q, 1),
+            "ref_points": points(r, 0), "ref_points_weight": points(r, 1)}
 
 
 def eval_error(model: SACPose, batch) -> float:
@@ -94,9 +103,11 @@ def eval_error(model: SACPose, batch) -> float:
 def overfit(batch, max_steps: int = MAX_STEPS, **model_overrides) -> tuple[SACPose, list[tuple[int, float]]]:
     """Train params.yaml's model (with overrides) on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
     torch.manual_seed(0)
-    cfg = load_params(Path(__file__).resolve().parents[1] / "params.yaml").model
-    model = SACPose(dataclasses.replace(cfg, **model_overrides))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
+    params = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    model = SACPose(dataclasses.replace(params.model, **model_overrides), params.loss)
+    # params.yaml's learning rate: 1e-3 fits the dense default faster but throws learned keypoints
+    # about (their soft-argmax positions move with every step) and they stop fitting
+    opt = torch.optim.AdamW(model.parameters(), lr=params.train.lr, weight_decay=0.0)
     warmup = 20  # linear warm-up, then cosine decay over max_steps
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * s / max_steps)))
@@ -134,9 +145,13 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+# params.yaml as it is (dense keypoints, matched object points, L_geo and L_match), and the same
+# with the paper's learned keypoints (mask-steered heatmaps, points sampled through the heatmaps).
+LEARNED = {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("overrides", [{}, {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2}],
-                         ids=["params", "learned-keypoints"])
+@pytest.mark.parametrize("overrides", [{}, LEARNED], ids=["params", "learned-keypoints"])
 def test_overfit_eight_pairs(one_thread, overrides):
     batch = fixed_pairs()
     assert batch["query_mask"].mean(dim=(1, 2, 3)).min() > 0.1, "object not in view"
