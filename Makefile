@@ -2,7 +2,13 @@
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed
+# Extras to install (pyproject.toml): dev for tests; the scheduled retrain uses EXTRAS=s3.
+EXTRAS ?= dev,ray
+# The stamp is named by the content of the dependency declarations, not their mtime, so a
+# venv restored from a CI cache into a fresh checkout counts as installed.
+DEPS_HASH := $(shell cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)
+comma  := ,
+STAMP  := $(VENV)/.installed-$(subst $(comma),+,$(EXTRAS))-$(DEPS_HASH)
 export PYOPENGL_PLATFORM ?= egl
 # Stage commands say `python`: it must be the venv's.
 export PATH := $(abspath $(VENV))/bin:$(PATH)
@@ -12,11 +18,12 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 setup: $(STAMP)
 	@bash scripts/system-deps.sh
 
-# Reinstall only when the dependency declarations change.
-$(STAMP): pyproject.toml constraints.txt
+# Reinstall only when the dependency declarations (or the extras) change.
+$(STAMP):
 	@bash scripts/system-deps.sh
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c constraints.txt -e ".[dev,ray]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
+	@rm -f $(VENV)/.installed*
 	@touch $@
 
 repro: setup

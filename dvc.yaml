@@ -5,6 +5,8 @@ stages:
   meshes:
     cmd: python -m pipeline.meshes
     deps:
+      # the team's mesh sets (meshes.source: meshsets/<set>): hashed, so a new or edited mesh reruns
+      - meshsets
       - pipeline/meshes.py
       - pipeline/meshsets.py
       - pipeline/procedural.py
@@ -13,7 +15,9 @@ stages:
     outs:
       - data/meshes
   render:
-    cmd: python -m pipeline.render
+    # Renders into data/views.work (not a DVC output: kept between runs, so an interrupted render
+    # resumes and added objects render alone) and publishes data/views from it as hard links.
+    cmd: python -m pipeline.render --work data/views.work
     deps:
       - data/meshes
       - pipeline/render.py
@@ -23,11 +27,10 @@ stages:
     params:
       - render
     outs:
-      # persist: DVC must not delete finished shards before a rerun, or an interrupted
-      # render could not resume. Each shard carries a key (params digest, mesh sha256,
-      # transform); the stage re-renders or deletes any shard whose key does not match.
-      - data/views:
-          persist: true
+      # No persist: the run cache restores only stages without persistent outputs. Each
+      # shard carries a key (params digest, mesh sha256, transform); the stage re-renders or
+      # deletes any shard in the work folder whose key does not match.
+      - data/views
   split:
     cmd: python -m pipeline.split
     deps:
@@ -69,10 +72,9 @@ stages:
       - train
     outs:
       - models/sacpose.pt
-      # persist + no cache: a rerun after an interruption resumes from the last epoch
-      - models/checkpoints:
-          persist: true
-          cache: false
+      # models/checkpoints/ (resume after an interruption, fingerprinted by params and data)
+      # is deliberately no output: a persistent output would keep the run cache from
+      # restoring this stage on another machine.
     metrics:
       - dvclive/metrics.json:
           cache: false
@@ -93,12 +95,15 @@ stages:
       - pack.seed
       - train.batch_size
       - train.device
+    # cache: false outputs other than metrics and plots keep DVC from saving a stage to the run
+    # cache, so metrics/plots (committed to git) is declared a plot and reports/ is cached.
     outs:
       - metrics/predictions.parquet
-      - metrics/plots:
-          cache: false
     metrics:
       - metrics/eval.json:
+          cache: false
+    plots:
+      - metrics/plots:
           cache: false
   report:
     cmd: python -m pipeline.report
@@ -113,8 +118,7 @@ stages:
       - evaluate.seed
       - train.log_every_steps
     outs:
-      - reports:
-          cache: false
+      - reports
 
 plots:
   - "Unseen categories: accuracy vs threshold":

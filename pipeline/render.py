@@ -1,7 +1,7 @@
 """Stage ``render``: every usable object of the mesh index -> view shards with masks and rotations.
 
     python -m pipeline.render [--params params.yaml] [--part I/N] [--index data/meshes/index.parquet]
-                              [--out data/views] [--workers W] [--contact-sheet PNG]
+                              [--out data/views] [--work DIR] [--workers W] [--contact-sheet PNG]
 
 Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
 ``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). Rerunning renders only
@@ -9,7 +9,10 @@ objects without a valid shard; ``--part I/N`` renders every N-th object from the
 folders of different parts merge by copying them together and running the stage once more
 (it renders nothing and rewrites the manifest). ``render.executor`` says who renders: this
 machine's processes (``pool``) or one Ray task per object on a Ray cluster (``ray``, see
-:mod:`pipeline.executors`); the outputs are the same bytes either way.
+:mod:`pipeline.executors`); the outputs are the same bytes either way. With ``--work DIR``
+the shards are rendered and kept in DIR, and ``--out`` is rebuilt at the end as hard links
+of the current set: DVC then needs no ``persist`` on ``--out`` to let an interrupted render
+resume (dvc.yaml does this).
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from pathlib import Path
 
 from pipeline.cli import stage_parser, start_stage
 from pipeline.meshsets import read_index
-from pipeline.views import RenderError, contact_sheet_from_views, parse_part, render_index, summary_line
+from pipeline.views import (RenderError, contact_sheet_from_views, parse_part, publish_views, render_index,
+                            summary_line)
 
 log = logging.getLogger("pipeline.render")
 
@@ -29,6 +33,8 @@ def main(argv=None) -> int:
     parser.add_argument("--part", default="0/1", help="render every N-th object starting at I (default 0/1: all)")
     parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index")
     parser.add_argument("--out", type=Path, default=Path("data/views"), help="output folder")
+    parser.add_argument("--work", type=Path, default=None,
+                        help="render into this folder (kept between runs) and publish --out from it")
     parser.add_argument("--workers", type=int, default=None, help="override render.workers (0 = cores)")
     parser.add_argument("--contact-sheet", type=Path, default=None, help="also write a contact sheet PNG here")
     args, params = start_stage(parser, argv)
@@ -42,10 +48,12 @@ def main(argv=None) -> int:
     config = params.render
     workers = args.workers if args.workers not in (None, 0) else (config.workers or None)
     try:
-        summary, manifest = render_index(read_index(args.index), config, args.out, part, workers)
+        summary, manifest = render_index(read_index(args.index), config, args.work or args.out, part, workers)
     except RenderError as err:
         log.error("%s", err)
         return 3
+    if args.work is not None:
+        publish_views(args.work, args.out, manifest)
     print(summary_line(summary, config.backend), flush=True)
     for object_id, reason in summary.rejects:
         log.info("rejected %s: %s", object_id, reason)

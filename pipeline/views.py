@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import time
 import traceback
 from collections import defaultdict
@@ -448,6 +449,27 @@ def render_index(rows: Iterable[dict[str, Any]], config: RenderConfig, out_dir: 
     summary.skipped = len(mine) - len(todo)
     manifest = write_manifest(out_dir, tasks, config)
     return summary, manifest
+
+
+def publish_views(work_dir: Path, out_dir: Path, manifest: dict[str, Any]) -> None:
+    """Make ``out_dir`` exactly the views of ``manifest`` in ``work_dir``, as hard links.
+
+    The work folder keeps every finished shard between runs (resume, and objects added to the
+    index render alone); ``out_dir`` holds only the current set, so a DVC output without
+    ``persist`` (which the run cache cannot restore) still resumes. Built beside ``out_dir``
+    under a temporary name and renamed into place.
+    """
+    names = [s["path"] for s in manifest["shards"]] + ["manifest.json", "rejects.json"]
+    names += [str(reject_path(Path(), r["object_id"])) for r in json.loads((work_dir / "rejects.json").read_text())]
+    staging = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
+    if staging.exists():
+        shutil.rmtree(staging)
+    (staging / REJECTS_DIR).mkdir(parents=True)
+    for name in names:
+        os.link(work_dir / name, staging / name)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    os.replace(staging, out_dir)
 
 
 def summary_line(summary: RunSummary, backend: str) -> str:

@@ -1,0 +1,226 @@
+"""The scheduled-retrain scenario of tests/test_retrain_workflow.py, in two phases.
+
+    python tests/retrain_scenario.py prepare ROOT    # network allowed: user, origin repo, venv cache
+    unshare -n sh -c 'ip link set lo up; exec python tests/retrain_scenario.py scenario ROOT'
+
+``prepare`` makes the runner user, the "team's" git repository (ROOT/origin: this checkout
+with a tiny params.yaml and a mesh set under meshsets/ tracked with ``dvc add``) and fills
+the runner's actions/cache with the workflow's own venv, by running the workflow's first
+steps (checkout, setup-python, cache, system packages, ``make setup``) for real; that is the
+one phase that installs packages, so it runs outside the network namespace.
+
+``scenario`` runs in a network namespace whose only interface is loopback: it starts moto's
+S3 server on 127.0.0.1 with IAM access control, pushes the team's meshes, then runs the
+workflow job (scripts/run_workflow.py) in fresh clones: first run, a second machine, a
+learning-rate change, an added mesh, a gate baseline out of reach, wrong credentials and an
+unreachable endpoint. Each run's report (step outcomes, logs, wall times) and summary file
+go to ROOT/results.json for the test to check.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pwd
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import trimesh
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_pipeline_e2e import TINY, _tiny_params, copy_repository  # noqa: E402
+
+USER = "sacpose-ci"
+BUCKET = "sacpose-team"
+REMOTE = f"s3://{BUCKET}/cache"
+MESH_SET = "meshsets/tiny"
+SETUP_STEP = "Set up the venv"
+GIT = ["git", "-c", "user.email=team@example.invalid", "-c", "user.name=team"]
+# meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml
+TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
+                "split": {"test_categories": ["cone"], "val_fraction": 0.5}}
+# a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
+BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
+BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,
+                                             "acc30": 1.0}}}
+
+
+def sh(command: list[str], cwd: Path | None = None, env: dict | None = None) -> str:
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({result.returncode}):\n{result.stdout}\n{result.stderr}")
+    return result.stdout + result.stderr
+
+
+def dvc(origin: Path, *args: str, env: dict | None = None) -> str:
+    return sh([sys.executable, "-m", "dvc", *args], cwd=origin, env={**os.environ, **(env or {})})
+
+
+def commit(origin: Path, message: str) -> None:
+    sh(GIT + ["add", "-A"], cwd=origin)
+    sh(GIT + ["commit", "-qm", message], cwd=origin)
+
+
+def make_mesh(path: Path, category: str, index: int) -> None:
+    makers = {"box": lambda i: trimesh.creation.box(extents=[1.0, 0.5 + 0.1 * i, 0.3]),
+              "cone": lambda i: trimesh.creation.cone(radius=0.4, height=1.0 + 0.2 * i),
+              "capsule": lambda i: trimesh.creation.capsule(height=1.0 + 0.3 * i, radius=0.3)}
+    mesh = makers[category](index)
+    mesh.visual.vertex_colors = (mesh.vertices - mesh.vertices.min(0)) / mesh.extents * 200 + 30
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(path)
+
+
+# --- prepare (network for package registries) ------------------------------------------------
+
+def ensure_user() -> pwd.struct_passwd:
+    try:
+        return pwd.getpwnam(USER)
+    except KeyError:
+        sh(["useradd", "--system", "--no-create-home", "--home-dir", "/nonexistent", "--shell", "/bin/bash", USER])
+        return pwd.getpwnam(USER)
+
+
+def make_origin(origin: Path) -> None:
+    origin.mkdir(parents=True)
+    copy_repository(origin)  # the checkout's files, committed in a new repository on branch main
+    sh(GIT + ["branch", "-M", "main"], cwd=origin)
+    params = _tiny_params(yaml.safe_load((ROOT / "params.yaml").read_text()), TINY_RETRAIN)
+    (origin / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (origin / "reference" / "baseline_eval.json").write_text(json.dumps(BASELINE_ANY))
+    for category in ("box", "cone", "capsule"):
+        for i in range(2):
+            make_mesh(origin / MESH_SET / category / f"{category}{i}.ply", category, i)
+    dvc(origin, "add", "-q", MESH_SET)
+    commit(origin, "tiny retrain config and the team's mesh set")
+
+
+def runner_args(root: Path, name: str, secrets: dict) -> list[str]:
+    run_dir = root / "runs" / name
+    run_dir.mkdir(parents=True)
+    secrets_file = run_dir / "secrets.env"
+    secrets_file.write_text("".join(f"{k}={v}\n" for k, v in secrets.items()))
+    return [sys.executable, str(ROOT / "scripts" / "run_workflow.py"), "--repo", str(root / "origin"),
+            "--workspace", str(root / "runner" / "work" / "sacpose" / "sacpose"), "--user", USER,
+            "--secrets", str(secrets_file), "--summary", str(run_dir / "summary.md"),
+            "--tool-cache", str(root / "runner" / "toolcache"), "--cache-dir", str(root / "runner" / "cache"),
+            "--artifacts", str(run_dir / "artifacts"), "--report", str(run_dir / "report.json")]
+
+
+def run_job(root: Path, name: str, secrets: dict, *extra: str) -> dict:
+    start = time.monotonic()
+    result = subprocess.run(runner_args(root, name, secrets) + list(extra), capture_output=True, text=True)
+    run_dir = root / "runs" / name
+    report = json.loads((run_dir / "report.json").read_text()) if (run_dir / "report.json").is_file() else {}
+    summary = run_dir / "summary.md"
+    return {"name": name, "exit": result.returncode, "wall_s": round(time.monotonic() - start, 2),
+            "output": result.stdout + result.stderr, "report": report,
+            "summary": summary.read_text() if summary.is_file() else ""}
+
+
+def prepare(root: Path) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    os.chmod(root, 0o755)  # the runner user reads the origin and the tool cache through it
+    ensure_user()
+    make_origin(root / "origin")
+    seed = run_job(root, "seed", {}, "--until", SETUP_STEP)
+    (root / "seed.json").write_text(json.dumps(seed, indent=1))
+    if seed["exit"] != 0:
+        raise SystemExit(f"seeding the venv cache failed:\n{seed['output'][-4000:]}")
+
+
+# --- scenario (loopback only) ---------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def start_s3(root: Path) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    log = (root / "moto.log").open("w")
+    # IAM access control after the first 3 requests (the ones that create the team's user and key)
+    server = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+                              env={**os.environ, "INITIAL_NO_AUTH_ACTION_COUNT": "3"}, stdout=log,
+                              stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return server, f"http://127.0.0.1:{port}"
+        except OSError:
+            if time.monotonic() > deadline or server.poll() is not None:
+                raise RuntimeError(f"moto_server did not start: {(root / 'moto.log').read_text()}")
+            time.sleep(0.2)
+
+
+def team_credentials(endpoint: str) -> dict:
+    import boto3
+    anonymous = dict(endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id="bootstrap",
+                     aws_secret_access_key="bootstrap")
+    iam = boto3.client("iam", **anonymous)
+    iam.create_user(UserName="retrain")
+    policy = {"Version": "2012-10-17", "Statement": [{"Effect": "Allow", "Action": "s3:*", "Resource": "*"}]}
+    iam.put_user_policy(UserName="retrain", PolicyName="dvc-remote", PolicyDocument=json.dumps(policy))
+    key = iam.create_access_key(UserName="retrain")["AccessKey"]
+    credentials = {"AWS_ACCESS_KEY_ID": key["AccessKeyId"], "AWS_SECRET_ACCESS_KEY": key["SecretAccessKey"]}
+    boto3.client("s3", **{**anonymous, **{k.lower(): v for k, v in credentials.items()}}).create_bucket(Bucket=BUCKET)
+    return credentials
+
+
+def team_remote(origin: Path, endpoint: str) -> None:
+    """The team's own remote config (config.local, not committed), as a developer has it."""
+    dvc(origin, "remote", "add", "--local", "-d", "-f", "team", REMOTE)
+    dvc(origin, "remote", "modify", "--local", "team", "endpointurl", endpoint)
+    dvc(origin, "remote", "modify", "--local", "team", "region", "us-east-1")
+
+
+def team_push(origin: Path, credentials: dict) -> None:
+    dvc(origin, "push", f"{MESH_SET}.dvc", env={**credentials, "AWS_EC2_METADATA_DISABLED": "true"})
+
+
+def set_lr(origin: Path, lr: float) -> None:
+    params = yaml.safe_load((origin / "params.yaml").read_text())
+    params["train"]["lr"] = lr
+    (origin / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def scenario(root: Path) -> None:
+    origin = root / "origin"
+    server, endpoint = start_s3(root)
+    try:
+        credentials = team_credentials(endpoint)
+        team_remote(origin, endpoint)
+        team_push(origin, credentials)
+        secrets = {"DVC_REMOTE_URL": REMOTE, "DVC_REMOTE_ENDPOINT_URL": endpoint, "AWS_DEFAULT_REGION": "us-east-1",
+                   **credentials}
+        runs = [run_job(root, "first", secrets), run_job(root, "second", secrets)]
+        set_lr(origin, 0.01)
+        commit(origin, "train.lr: 0.01")
+        runs.append(run_job(root, "lr", secrets))
+        make_mesh(origin / MESH_SET / "box" / "box2.ply", "box", 2)
+        dvc(origin, "add", "-q", MESH_SET)
+        team_push(origin, credentials)
+        commit(origin, "team set: box2")
+        runs.append(run_job(root, "mesh", secrets))
+        (origin / "reference" / "baseline_eval.json").write_text(json.dumps(BASELINE_UNREACHABLE))
+        commit(origin, "a baseline no model reaches")
+        runs.append(run_job(root, "gate", secrets))
+        runs.append(run_job(root, "wrong-credentials", {**secrets, "AWS_SECRET_ACCESS_KEY": "not-the-key"}))
+        runs.append(run_job(root, "unreachable", {**secrets, "DVC_REMOTE_ENDPOINT_URL": f"http://127.0.0.1:{free_port()}"}))
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    interfaces = sh(["ip", "-o", "link", "show"])
+    (root / "results.json").write_text(json.dumps({"runs": runs, "interfaces": interfaces}, indent=1))
+
+
+if __name__ == "__main__":
+    phase, where = sys.argv[1], Path(sys.argv[2])
+    {"prepare": prepare, "scenario": scenario}[phase](where)
