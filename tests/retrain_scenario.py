@@ -42,8 +42,10 @@ MESH_SET = "meshsets/tiny"
 SETUP_STEP = "Set up the venv"
 GIT = ["git", "-c", "user.email=team@example.invalid", "-c", "user.name=team"]
 # meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml
+# (a few more epochs than TINY's: the first run should take long enough to compare with)
 TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
-                "split": {"test_categories": ["cone"], "val_fraction": 0.5}}
+                "split": {"test_categories": ["cone"], "val_fraction": 0.5},
+                "train": {**TINY["train"], "epochs": 16, "max_steps": 0}}
 # a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
 BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
 BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,

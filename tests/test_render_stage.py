@@ -20,8 +20,8 @@ import yaml
 
 from pipeline.meshsets import INDEX_SCHEMA
 from pipeline.params import load_params
-from pipeline.views import (VIEW_SCHEMA, decode_mask, decode_rgb, parse_part, read_views, render_index,
-                            select_part, sha256_file)
+from pipeline.views import (VIEW_SCHEMA, decode_mask, decode_rgb, parse_part, publish_views, read_views,
+                            render_index, select_part, sha256_file)
 
 ROOT = Path(__file__).resolve().parents[1]
 RENDER = {"image_size": 64, "views_per_object": 8, "workers": 1, "seed": 3}
@@ -283,3 +283,21 @@ def test_the_pool_keeps_its_import_path_and_signature():
     assert run_pool is executors.run_pool
     assert list(inspect.signature(run_pool).parameters) == ["tasks", "config", "out_dir", "workers", "progress",
                                                             "max_crashes"]
+
+
+def test_publish_views_links_exactly_the_current_set(tiny, tmp_path):
+    """The stage's --out as DVC sees it: the work folder's current shards, rejects and manifest."""
+    work = tmp_path / "work"
+    shutil.copytree(tiny["reference"], work)
+    (work / "views-gone.arrow").write_bytes(b"a shard of an object no longer in the index")
+    out = tmp_path / "views"
+    (out / "rejects").mkdir(parents=True)
+    (out / "views-stale.arrow").write_bytes(b"left from an older run")
+    publish_views(work, out, tiny["manifest"])
+    assert shard_digests(out) == shard_digests(tiny["reference"])
+    assert json.loads((out / "manifest.json").read_text()) == tiny["manifest"]
+    assert sorted(p.name for p in (out / "rejects").iterdir()) == sorted(
+        p.name for p in (tiny["reference"] / "rejects").iterdir())
+    shard = out / tiny["manifest"]["shards"][0]["path"]
+    assert shard.stat().st_ino == (work / shard.name).stat().st_ino  # a link, not a copy
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["views", "work"]  # no staging folder left

@@ -129,7 +129,7 @@ def test_the_summary_holds_the_metrics_diff_table(runs):
     assert "## dvc metrics diff (vs main)" in summary
     table = summary.split("## dvc metrics diff (vs main)")[1].split("## Scoreboard")[0]
     header = next(line for line in table.splitlines() if line.startswith("|"))
-    assert re.match(r"\|\s*Path\s*\|\s*Metric\s*\|\s*main\s*\|\s*workspace\s*\|\s*Change\s*\|", header), header
+    assert re.match(r"\|\s*Path\s*\|\s*Metric\s*\|\s*origin/main\s*\|\s*workspace\s*\|\s*Change\s*\|", header), header
     assert re.search(r"\|\s*metrics/eval\.json\s*\|\s*test\.sacpose\.mae_deg\s*\|", table)
 
 
