@@ -10,6 +10,8 @@ stages:
       - pipeline/meshes.py
       - pipeline/meshsets.py
       - pipeline/procedural.py
+      - pipeline/objaverse.py
+      - pipeline/views_release.py
     params:
       - meshes
     outs:
@@ -23,6 +25,7 @@ stages:
       - pipeline/render.py
       - pipeline/views.py
       - pipeline/executors.py
+      - pipeline/views_release.py
       - render
     params:
       - render

@@ -10,9 +10,10 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
+  lvis_annotations: null  # Objaverse-LVIS category -> uids JSON; set: source is a Zero123 views_release root (README)
 
 render:
-  backend: pyrender
+  backend: pyrender  # pyrender | blender | views_release (import Zero123 renders listed by the mesh index)
   image_size: 256  # square image side, px
   views_per_object: 12
   radius_range: [1.5, 2.2]

@@ -96,6 +96,9 @@ def _note_device(summary: RunSummary, device: str, worker: str) -> None:
 
 def _worker_main(conn, config: RenderConfig, out_dir: str, threads: int) -> None:
     """One render process: a renderer for its whole life, one object per request."""
+    if config.backend == "views_release":  # imports Zero123 renders: no renderer to start
+        from pipeline.views_release import import_worker_main
+        return import_worker_main(conn, config, out_dir, threads)
     try:
         renderer = start_renderer(config, threads)
     except Exception as err:  # noqa: BLE001 - the whole stage cannot run: say why

@@ -224,6 +224,12 @@ def discover(source: str) -> list[SourceObject]:
         raise MeshSetError(f"meshes.source: '{source}' does not exist (expected 'procedural', a folder "
                            f"ROOT/<category>/<object> or a CSV manifest object_id,category,path)")
     if path.is_dir():
+        from pipeline.views_release import looks_like_views_release
+
+        if looks_like_views_release(path):
+            raise MeshSetError(f"meshes.source: '{source}' looks like a Zero123 views_release root (uid folders "
+                               f"of NNN.png + NNN.npy); set meshes.lvis_annotations to its LVIS annotation file "
+                               f"and render.backend: views_release")
         return discover_folder(path)
     if path.suffix.lower() == ".csv":
         return discover_manifest(path)
@@ -232,7 +238,17 @@ def discover(source: str) -> list[SourceObject]:
 
 def build_index(config: MeshesConfig, out_dir: Path) -> pa.Table:
     """Index the configured mesh set; raises MeshSetError when fewer than 2 categories remain usable."""
-    if config.source == "procedural":
+    if config.lvis_annotations is not None:
+        from pipeline.objaverse import LvisError
+        from pipeline.views_release import ViewsReleaseError, index_rows
+
+        try:
+            rows = index_rows(config)
+        except (LvisError, ViewsReleaseError) as err:
+            raise MeshSetError(str(err)) from None
+        if not rows:
+            raise MeshSetError(f"meshes.source: '{config.source}' has no uid folder of the chosen LVIS categories")
+    elif config.source == "procedural":
         rows = build_procedural(config, out_dir)
     else:
         objects = discover(config.source)

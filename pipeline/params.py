@@ -34,11 +34,15 @@ class MeshesConfig:
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     assemblies: int = field(default=0, metadata={"min": 0, "max": 1_000_000})
-    # Procedural categories to build; empty means all of them.
+    # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
     max_file_mb: float = field(default=256.0, metadata={"min": 0.001})
     max_faces: int = field(default=2_000_000, metadata={"min": 1})
+    # Objaverse-LVIS annotation file (category -> uids). When set, `source` is a Zero123
+    # views_release root (one folder of NNN.png + NNN.npy per uid), `categories`,
+    # `objects_per_category` and `seed` choose its uids, and render.backend must be views_release.
+    lvis_annotations: str | None = None
 
 
 @dataclass(frozen=True)

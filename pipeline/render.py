@@ -4,7 +4,9 @@
                               [--out data/views] [--work DIR] [--workers W] [--contact-sheet PNG]
 
 Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
-``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). Rerunning renders only
+``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). With ``render.backend:
+views_release`` the same pool imports Zero123 renders instead of rendering (the index then
+lists uid folders; ``pipeline.views_release``). Rerunning renders only
 objects without a valid shard; ``--part I/N`` renders every N-th object from the I-th, and
 folders of different parts merge by copying them together and running the stage once more
 (it renders nothing and rewrites the manifest). ``render.executor`` says who renders: this
@@ -24,6 +26,7 @@ from pipeline.cli import stage_parser, start_stage
 from pipeline.meshsets import read_index
 from pipeline.views import (RenderError, contact_sheet_from_views, parse_part, publish_views, render_index,
                             summary_line)
+from pipeline.views_release import ViewsReleaseError, check_index_backend
 
 log = logging.getLogger("pipeline.render")
 
@@ -47,8 +50,14 @@ def main(argv=None) -> int:
         return 2
     config = params.render
     workers = args.workers if args.workers not in (None, 0) else (config.workers or None)
+    rows = read_index(args.index)
     try:
-        summary, manifest = render_index(read_index(args.index), config, args.work or args.out, part, workers)
+        check_index_backend(rows, config)
+    except ViewsReleaseError as err:
+        log.error("%s", err)
+        return 2
+    try:
+        summary, manifest = render_index(rows, config, args.work or args.out, part, workers)
     except RenderError as err:
         log.error("%s", err)
         return 3

@@ -79,6 +79,9 @@ def params_digest(config: RenderConfig) -> str:
     from pipeline.config import to_mapping  # not at import: workers need not load the params stack
     from pipeline.params import section_digest
 
+    if config.backend == "views_release":  # only these change an imported view
+        return section_digest({"backend": config.backend, "hfov_deg": config.hfov_deg,
+                               "png_compression": config.png_compression})
     mapping = to_mapping(config)
     for key in EXECUTION_KEYS:
         mapping.pop(key, None)
@@ -405,9 +408,10 @@ def write_manifest(out_dir: Path, tasks: Sequence[ObjectTask], config: RenderCon
     manifest = {
         "format": FORMAT,
         "params_digest": params_digest(config),
-        "backend": config.backend if config.backend == "pyrender" else f"blender-{config.blender.engine}",
-        "image_size": config.image_size,
-        "views_per_object": config.views_per_object,
+        "backend": config.backend if config.backend != "blender" else f"blender-{config.blender.engine}",
+        # imported views keep their files' size and count: each shard row says its own
+        "image_size": config.image_size if config.backend != "views_release" else None,
+        "views_per_object": config.views_per_object if config.backend != "views_release" else None,
         "objects": len(tasks), "rendered": len(shards), "rejected": len(rejects), "missing": missing,
         "complete": missing == 0,
         "rows": sum(s["rows"] for s in shards),
