@@ -219,8 +219,9 @@ def encode_imported(task: ObjectTask, views, config: RenderConfig) -> pa.Table:
     level = config.png_compression
     for number, image, R, t in views:
         alpha = image[..., 3]
-        bgr = image[..., :3].copy()
-        bgr[alpha == 0] = 0  # the renderers' background is black; stray colour would widen pack's crop box
+        bgr = np.ascontiguousarray(image[..., :3])
+        # the renderers' background is black; stray colour would widen pack's crop box
+        bgr = cv2.bitwise_and(bgr, bgr, mask=(alpha > 0).view(np.uint8))
         mask = alpha >= ALPHA_OBJECT
         size = image.shape[0]
         columns["object_id"].append(task.object_id)

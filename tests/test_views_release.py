@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401 - pa.compute
 import pytest
 import yaml
 
@@ -154,10 +155,12 @@ def test_index_backend_contract(round_trip):
 
 # --- bad folders ---------------------------------------------------------------------------
 
-def write_view(folder: Path, number: int, size: int = 32, R=None, alpha: bool = True) -> None:
-    """One synthetic Zero123 view: a disc on transparent black and a Blender [R | t]."""
+def write_view(folder: Path, number: int, size: int = 32, R=None, alpha: bool = True, stray: bool = False) -> None:
+    """One synthetic Zero123 view: a disc on transparent black (``stray``: transparent grey) and a Blender [R | t]."""
     folder.mkdir(parents=True, exist_ok=True)
     image = np.zeros((size, size, 4), np.uint8)
+    if stray:
+        image[..., :3] = 90
     cv2.circle(image, (size // 2, size // 2), size // 3, (40 + 20 * number, 120, 200, 255), -1)
     cv2.imwrite(str(folder / f"{number:03d}.png"), image if alpha else image[..., :3])
     position = np.array([np.cos(number), np.sin(number), 0.5]) * 2.0
@@ -181,6 +184,7 @@ def bad_root(tmp_path):
     (root / "bad_png" / "002.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     write_view(root / "no_alpha", 1, alpha=False)
     write_view(root / "not_rotation", 2, R=np.diag([1.0, 1.0, 0.5]))
+    write_view(root / "good_b", 0, stray=True)
     lvis = tmp_path / "lvis-annotations.json"
     lvis.write_text(json.dumps({"box": ["good_a", "no_npy", "bad_png", "lost_on_disk"],
                                 "ball": ["good_b", "no_alpha", "not_rotation"]}))
@@ -208,6 +212,9 @@ def test_bad_folders_are_named_rejects_with_their_reasons(bad_root, tmp_path, ca
     table = read_views(out)
     assert sorted(set(table.column("object_id").to_pylist())) == ["good_a", "good_b"]
     assert table.column("image_size").to_pylist() == [32] * 6
+    stray = table.filter(pa.compute.equal(table["object_id"], "good_b")).to_pylist()[0]
+    rgb, mask = decode_rgb(stray["rgb_png"]), decode_mask(stray["mask_png"])
+    assert mask.sum() == stray["mask_area"] > 0 and not rgb[~mask].any() and rgb[mask].any()  # black background
     # the rejects stick: a rerun neither retries them nor imports anything
     again, _ = render_index(rows, IMPORT, out, progress=False)
     assert again.rendered == 0 and again.rejected == 0 and again.skipped == 6
