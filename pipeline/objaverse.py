@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     parser.add_argument("--params", default="params.yaml", help="params file for the defaults (default ./params.yaml)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from pipeline.params import ParamsError, load_params, MeshesConfig
+    from pipeline.params import MeshesConfig, ParamsError, load_params
 
     try:
         meshes = load_params(args.params).meshes if Path(args.params).is_file() else MeshesConfig()
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
         log.error("%s", err)
         return 2
     categories = meshes.categories if args.categories is None else tuple(args.categories)
-    per_category = args.objects_per_category or meshes.objects_per_category
+    per_category = meshes.objects_per_category if args.objects_per_category is None else args.objects_per_category
     seed = meshes.seed if args.seed is None else args.seed
     if per_category < 1 or seed < 0:
         parser.error("--objects-per-category must be >= 1 and --seed >= 0")
