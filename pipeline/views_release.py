@@ -91,12 +91,13 @@ def uid_folders(root: Path) -> dict[str, Path]:
 
 
 def looks_like_views_release(root: Path) -> bool:
-    """True when the first subfolder of ``root`` holds ``NNN.png`` / ``NNN.npy`` files."""
+    """True when the first subfolder of ``root`` holds a view: both ``NNN.png`` and ``NNN.npy``."""
     try:
         first = min((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")), default=None)
+        views = view_files(first) if first is not None else {}
     except OSError:
         return False
-    return first is not None and any(VIEW_FILE.fullmatch(p.name) for p in first.iterdir())
+    return any(len(files) == 2 for files in views.values())
 
 
 def index_rows(config) -> list[dict[str, Any]]:
