@@ -182,17 +182,22 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
 
 
 def test_experiment_on_imported_views_release_renders(tiny_repo, tmp_path):
-    """The tiny run's own views in Zero123's layout, imported by an experiment: split to evaluate run unchanged."""
+    """The workspace's views in Zero123's layout, imported by an experiment: split to evaluate run unchanged."""
     from pipeline.views_release import export_views_release
 
     workdir, _ = tiny_repo
     root, lvis = tmp_path / "views_release", tmp_path / "lvis-annotations.json"
-    export_views_release(workdir / "data" / "views", root, lvis)
+    rendered = json.loads((workdir / "data" / "views" / "manifest.json").read_text())
+    exported = export_views_release(workdir / "data" / "views", root, lvis)
     packed = json.loads((workdir / "data" / "shards" / "test" / "manifest.json").read_text())["counts"]
     output = dvc(workdir, "exp", "run", "-n", "zero123", "-S", f"meshes.source={root}",
-                 "-S", f"meshes.lvis_annotations={lvis}", "-S", "render.backend=views_release")
+                 "-S", f"meshes.lvis_annotations={lvis}", "-S", "render.backend=views_release",
+                 "-S", "meshes.objects_per_category=1000")  # every exported object
     assert ran_stages(output) == STAGES
-    assert "render: 8 objects (48 views)" in output
+    views = json.loads((workdir / "data" / "views" / "manifest.json").read_text())
+    assert (views["backend"], views["rejected"]) == ("views_release", 0)
+    assert views["rendered"] == sum(len(ids) for ids in exported.values()) == rendered["rendered"]
+    assert views["rows"] == rendered["rows"]
     experiment = _find(json.loads(dvc(workdir, "exp", "show", "--json")), lambda d: d.get("name") == "zero123")
     scores = _find(experiment, lambda d: "metrics/eval.json" in d)["metrics/eval.json"]["data"]
     assert scores["test"]["sacpose"]["pairs"] == packed["pairs"]  # the same pairs as from the rendered views
