@@ -25,6 +25,7 @@ tests' round-trip fixture, and a way to hand our renders to tools trained on Zer
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ from typing import Any, Iterable, Mapping
 import cv2
 import numpy as np
 import pyarrow as pa
+from tqdm import tqdm
 
 from pipeline.files import write_atomic
 from pipeline.views import (VIEW_SCHEMA, ObjectResult, ObjectTask, decode_mask, decode_rgb, encode_png,
@@ -74,7 +76,7 @@ def view_files(folder: Path) -> dict[int, dict[str, Path]]:
 def folder_digest(folder: Path) -> str:
     """sha256 over the names and contents of a folder's view files: the import's content key."""
     digest = hashlib.sha256()
-    for number, files in view_files(folder).items():
+    for files in view_files(folder).values():
         for kind in sorted(files):
             digest.update(f"{files[kind].name}\0".encode())
             digest.update(hashlib.sha256(files[kind].read_bytes()).digest())
@@ -108,7 +110,6 @@ def index_rows(config) -> list[dict[str, Any]]:
     """
     from pipeline.meshsets import _row  # the one place index rows are shaped
     from pipeline.objaverse import load_lvis, select_lvis
-    from tqdm import tqdm
 
     root = Path(config.source)
     folders = uid_folders(root)
@@ -198,7 +199,8 @@ def read_folder(folder: Path) -> list[tuple[int, np.ndarray, np.ndarray, np.ndar
         raise _BadView("no NNN.png / NNN.npy view files")
     views, problems = [], []
     for number, pair in files.items():
-        missing = [f"{Path(next(iter(pair.values()))).stem}.{k} missing" for k in ("png", "npy") if k not in pair]
+        stem = next(iter(pair.values())).stem  # as named on disk (000, or 0000 in other layouts)
+        missing = [f"{stem}.{kind} missing" for kind in ("png", "npy") if kind not in pair]
         if missing:
             problems += missing
             continue
@@ -293,8 +295,7 @@ def export_views_release(views_dir: Path, root: Path, lvis_path: Path | None = N
         R = np.array(record["R"]).reshape(3, 3)
         t = -R @ np.array(record["cam_pos"])
         blender = np.hstack([BLENDER_TO_OPENCV @ R, (BLENDER_TO_OPENCV @ t)[:, None]]).astype(np.float32)
-        buffer = _npy_bytes(blender)
-        write_atomic(folder / f"{record['view']:03d}.npy", buffer)
+        write_atomic(folder / f"{record['view']:03d}.npy", _npy_bytes(blender))
         categories[record["category"]].add(record["object_id"])
     annotations = {c: sorted(ids) for c, ids in sorted(categories.items())}
     if lvis_path is not None:
@@ -303,8 +304,6 @@ def export_views_release(views_dir: Path, root: Path, lvis_path: Path | None = N
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
-    import io
-
     buffer = io.BytesIO()
     np.save(buffer, array, allow_pickle=False)
     return buffer.getvalue()

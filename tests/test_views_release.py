@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -134,7 +135,6 @@ def test_rerun_imports_nothing_and_an_edited_folder_again(round_trip, tmp_path):
     assert manifest == round_trip["manifest"]
     # an edited folder gets a new digest in the index and is the only one imported again
     copy = tmp_path / "root"
-    import shutil
     shutil.copytree(round_trip["root"], copy)
     victim = sorted(p for p in copy.iterdir())[0]
     cv2.imwrite(str(victim / "000.png"), np.zeros((64, 64, 4), np.uint8))
