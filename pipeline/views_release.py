@@ -266,14 +266,19 @@ def import_object(task: ObjectTask, config: RenderConfig, out_dir: Path) -> Obje
 
 def import_worker_main(conn, config: RenderConfig, out_dir: str, threads: int) -> None:
     """One import process of the render stage's pool (same protocol as its render workers)."""
+    from pipeline.executors import worker_name
+
     cv2.setNumThreads(1)  # one folder per process at a time; the pool is the parallelism
-    conn.send(("ready", None))
+    name = worker_name()
+    conn.send(("ready", ("", name)))  # no render device
     try:
         while True:
             task = conn.recv()
             if task is None:
                 break
-            conn.send(("result", import_object(task, config, Path(out_dir))))
+            result = import_object(task, config, Path(out_dir))
+            result.worker = name
+            conn.send(("result", result))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass
 
