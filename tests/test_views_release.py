@@ -149,6 +149,8 @@ def test_index_backend_contract(round_trip):
     with pytest.raises(ViewsReleaseError, match="meshes.lvis_annotations"):
         check_index_backend(round_trip["mesh_rows"], IMPORT)
     check_index_backend(round_trip["rows"], IMPORT)
+    with pytest.raises(ViewsReleaseError, match="set render.executor: pool"):
+        check_index_backend(round_trip["rows"], RenderConfig(backend="views_release", executor="ray"))
     with pytest.raises(MeshSetError, match="looks like a Zero123 views_release root"):
         discover(str(round_trip["root"]))
 
