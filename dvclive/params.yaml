@@ -45,4 +45,7 @@ model:
   keypoint_encoder: true
   regression: correspondence
   confidence: true
+  svd_gradient_floor: 0.05
+  points: match
+  match_tau: 0.05
   pe_freqs: 6
