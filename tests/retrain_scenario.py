@@ -44,10 +44,10 @@ GIT = ["git", "-c", "user.email=team@example.invalid", "-c", "user.name=team"]
 # meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml
 # (more epochs than TINY's: the first run must take long enough against the fixed cost of a
 # restore, about 5 s of process starts and pulls; at 16 epochs a loaded CI machine measured
-# 5.5 s against 23.5 s, over the 20 % the scenario allows)
+# 5.5 s against 23.5 s, over the 20 % the scenario allows; 80 epochs 5.8 s against 31.8 s idle)
 TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
                 "split": {"test_categories": ["cone"], "val_fraction": 0.5},
-                "train": {**TINY["train"], "epochs": 80, "max_steps": 0}}
+                "train": {**TINY["train"], "epochs": 250, "max_steps": 0}}
 # a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
 BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
 BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,
