@@ -50,7 +50,10 @@ def main() -> int:
     parser.add_argument("--eval-every", type=int, default=300)
     parser.add_argument("--train-subset", type=int, default=256, help="training pairs scored per evaluation")
     parser.add_argument("--threads", type=int, default=0)
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"), help="train/ (and val/, test/) shards")
+    parser.add_argument("--test-shards", type=Path, default=None,
+                        help="test shards scored instead of --shards/test (the same unseen pairs across probes)")
+    parser.add_argument("--save", type=Path, default=None, help="write the final weights (a model file evaluate loads)")
     parser.add_argument("-S", "--set", action="append", default=[], help="params override key=value")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -72,7 +75,7 @@ def main() -> int:
         list(range(0, len(train_loader.dataset), max(1, len(train_loader.dataset) // args.train_subset))))
     fixed = {"train": torch.utils.data.DataLoader(subset, batch_size=64),
              "val": make_loader(args.shards / "val", mcfg.image_size, 64, canonical=mcfg.canonical_inplane),
-             "test": make_loader(args.shards / "test", mcfg.image_size, 64, canonical=mcfg.canonical_inplane)}
+             "test": make_loader(args.test_shards or args.shards / "test", mcfg.image_size, 64, canonical=mcfg.canonical_inplane)}
     torch.manual_seed(cfg.seed)
     model = SACPose(mcfg, params.loss)
     optimizer = make_optimizer(model, cfg)
@@ -112,6 +115,10 @@ def main() -> int:
             if step >= args.steps:
                 break
         epoch += 1
+    if args.save:
+        from pipeline.config import to_mapping
+        from sacpose.checkpoint import save_model
+        save_model(args.save, model, to_mapping(params), probe=args.name)
     out = Path("probes") / f"{args.name}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps, "curve": curve}, indent=1))
