@@ -131,6 +131,21 @@ evaluate:
   angle_bin_deg: 15.0
   baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
+  linemod:  # LINEMOD in BOP format (README: Real images); off while root is null
+    root: null  # the BOP dataset folder, e.g. /data/bop/lm
+    split: test
+    objects: [cat, benchvise, cam, driller, duck]  # the paper's five unseen objects; names or BOP ids as text
+    pairs_per_object: 1000
+    max_pair_angle_deg: 90.0  # after zeroing each camera's in-plane (first ZXZ Euler) angle
+    seed: 0
+    background: keep  # keep: the photo around the object | black: zero outside the mask
+  co3d:  # CO3D v2 (README: Real images); off while root is null
+    root: null  # the folder holding <category>/frame_annotations.jgz
+    categories: [ball, book, couch, frisbee, hotdog, kite, remote, sandwich, skateboard, suitcase]  # RelPose++'s unseen 10
+    pairs_per_sequence: 10
+    sequences_per_category: 0  # 0 = every sequence
+    seed: 0
+    background: keep
 
 gate:  # regression gate of scheduled retraining: python -m pipeline.gate
   baseline: reference/baseline_eval.json  # committed reference metrics

@@ -76,6 +76,50 @@ class PackConfig:
     background_dir: str | None = None
 
 
+LINEMOD_TEST_OBJECTS = ("cat", "benchvise", "cam", "driller", "duck")  # the paper's held-out five (BOP ids 6 2 4 8 9)
+# RelPose++'s 10 unseen CO3D categories (the other 41 train)
+CO3D_TEST_CATEGORIES = ("ball", "book", "couch", "frisbee", "hotdog", "kite", "remote", "sandwich", "skateboard",
+                        "suitcase")
+
+
+@dataclass(frozen=True)
+class LinemodConfig:
+    """LINEMOD (or any BOP dataset) as real photographs: the paper's pairs, scored in ``metrics/eval.json``."""
+
+    # BOP dataset folder (the one holding <split>/, models/, e.g. .../bop/lm); null = not evaluated
+    root: str | None = None
+    split: str = "test"  # BOP split folder under root
+    # LM names (ape ... phone) or BOP object ids as text ("6"); per-object rows, then their mean
+    objects: tuple[str, ...] = LINEMOD_TEST_OBJECTS
+    pairs_per_object: int = field(default=1000, metadata={"min": 1})
+    # candidate pairs: relative angle below this once each camera's in-plane (first ZXZ Euler) angle is zeroed
+    max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
+    seed: int = field(default=0, metadata={"min": 0})
+    # keep: the photo's own pixels around the object (the paper's box crop) | black: outside the mask zeroed,
+    # as sacpose.predict does with a mask file
+    background: Literal["keep", "black"] = "keep"
+
+    def __post_init__(self):
+        if not self.objects:
+            raise ValueError("objects: empty; name at least one object (e.g. cat)")
+
+
+@dataclass(frozen=True)
+class Co3dConfig:
+    """CO3D v2 as real photographs: RelPose++'s unseen categories, random frame pairs per sequence."""
+
+    root: str | None = None  # CO3D v2 folder holding <category>/frame_annotations.jgz; null = not evaluated
+    categories: tuple[str, ...] = CO3D_TEST_CATEGORIES
+    pairs_per_sequence: int = field(default=10, metadata={"min": 1})
+    sequences_per_category: int = field(default=0, metadata={"min": 0, "help": "0 = every sequence"})
+    seed: int = field(default=0, metadata={"min": 0})
+    background: Literal["keep", "black"] = "keep"
+
+    def __post_init__(self):
+        if not self.categories:
+            raise ValueError("categories: empty; name at least one CO3D category")
+
+
 @dataclass(frozen=True)
 class EvaluateConfig:
     """What the evaluate stage measures, and against what."""
@@ -87,6 +131,9 @@ class EvaluateConfig:
     # Further trained models scored on the same pairs (e.g. the `global` regression ablation),
     # each named by its file stem; missing files are skipped with a log line.
     compare_models: tuple[str, ...] = ()
+    # Real photographs (README: Real images): each adds its section to metrics/eval.json when its root is set.
+    linemod: LinemodConfig = LinemodConfig()
+    co3d: Co3dConfig = Co3dConfig()
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,302 @@
+"""BOP-format datasets (LINEMOD as ``lm``, LM-O, YCB-V, T-LESS): a reader, and a writer of the render's views.
+
+    python -m pipeline.bop --views data/views --out /tmp/bop_fixture [--meshes data/meshes/index.parquet]
+
+Layout (protocol.md, "Data formats and protocols")::
+
+    <root>/<split>/<scene>/scene_camera.json   per image: cam_K (row-major 3x3), depth_scale
+                          /scene_gt.json       per image: [{cam_R_m2c, cam_t_m2c (mm), obj_id}, ...]
+                          /scene_gt_info.json  per image: [{bbox_obj, bbox_visib, visib_fract, ...}, ...]
+                          /rgb/NNNNNN.png      (or .jpg)
+                          /mask_visib/NNNNNN_KKKKKK.png   KKKKKK = index of the instance in scene_gt
+    <root>/models/obj_NNNNNN.ply, models_info.json
+
+``cam_R_m2c`` maps model coordinates to the OpenCV camera (x right, y down, z forward), so it
+is the project's world-to-camera R with the world = the model frame. The reader is strict
+about what the evaluation needs (a missing annotation file, a K that is not invertible, a
+rotation that is not one: :class:`BopError` naming the file) and counts what it can do
+without (an instance whose image or mask file is missing is skipped, counted and logged).
+
+The writer exports the render stage's views (any backend) of one object per scene, the
+object at the origin, so the project's own renders are a BOP fixture with known poses.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Mapping
+
+import cv2
+import numpy as np
+
+from pipeline.files import write_atomic
+from pipeline.views import decode_mask, encode_png, read_views
+
+if TYPE_CHECKING:
+    import trimesh
+
+log = logging.getLogger("pipeline.bop")
+
+# BOP object ids of LINEMOD (lm); the paper's 13 leave out bowl (3) and cup (7).
+LM_OBJECTS = {1: "ape", 2: "benchvise", 3: "bowl", 4: "cam", 5: "can", 6: "cat", 7: "cup", 8: "driller", 9: "duck",
+              10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone"}
+LM_TRAIN_OBJECTS = ("ape", "can", "eggbox", "glue", "holepuncher", "iron", "lamp", "phone")  # the paper's 8
+ROTATION_TOLERANCE = 1e-3  # |R R^T - I|: BOP stores 8 significant digits, far inside this
+MIN_ABS_DET_K = 1e-9
+MM_PER_UNIT = 1000.0  # the writer's scale: render units (object longest side 1) to BOP millimetres
+
+
+class BopError(ValueError):
+    """A BOP folder the reader cannot use; the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class BopInstance:
+    """One annotated object instance in one image."""
+
+    scene: str
+    image_id: int
+    instance: int          # index in the image's scene_gt list (the KKKKKK of its mask file)
+    obj_id: int
+    K: np.ndarray          # (3, 3) pixels
+    R: np.ndarray          # (3, 3) cam_R_m2c: model -> OpenCV camera
+    t_mm: np.ndarray       # (3,) cam_t_m2c
+    bbox_obj: tuple[int, int, int, int]    # x, y, w, h of the whole projected object (may leave the image)
+    bbox_visib: tuple[int, int, int, int]  # x, y, w, h of its visible part
+    visib_fract: float
+    rgb_path: Path
+    mask_path: Path
+
+
+@dataclass
+class BopRead:
+    """What :func:`read_bop` found: the usable instances and the count of each kind of skip."""
+
+    instances: list[BopInstance]
+    skipped: Counter = field(default_factory=Counter)  # reason -> instances left out
+
+
+def object_name(obj_id: int) -> str:
+    """``cat`` for LINEMOD's id 6; other ids as ``obj_000042``."""
+    return LM_OBJECTS.get(obj_id, f"obj_{obj_id:06d}")
+
+
+def resolve_object_ids(names: Iterable[str]) -> list[int]:
+    """BOP ids of LM names (``cat``) or ids given as text (``"6"``); an unknown name is a BopError."""
+    by_name = {v: k for k, v in LM_OBJECTS.items()}
+    ids = []
+    for name in names:
+        if name.isdigit():
+            ids.append(int(name))
+        elif name in by_name:
+            ids.append(by_name[name])
+        else:
+            raise BopError(f"object {name!r}: neither a BOP id nor a LINEMOD name ({', '.join(LM_OBJECTS.values())})")
+    return ids
+
+
+def _load_json(path: Path) -> dict:
+    if not path.is_file():
+        raise BopError(f"{path}: missing (every BOP scene needs scene_camera.json, scene_gt.json and "
+                       "scene_gt_info.json)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise BopError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise BopError(f"{path}: expected a mapping of image ids, got {type(data).__name__}")
+    return data
+
+
+def _matrix(values, path: Path, what: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.size != 9 or not np.all(np.isfinite(array)):
+        raise BopError(f"{path}: {what} must be 9 finite numbers (row-major 3x3), got {values!r}")
+    return array.reshape(3, 3)
+
+
+def check_intrinsics(K: np.ndarray, path: Path, image_id: int) -> np.ndarray:
+    """K itself; a K that cannot be inverted (zero focal length ...) is a BopError naming the file."""
+    if abs(np.linalg.det(K)) < MIN_ABS_DET_K:
+        raise BopError(f"{path}: image {image_id}: cam_K {K.reshape(-1).tolist()} is not invertible")
+    return K
+
+
+def check_rotation(R: np.ndarray, path: Path, image_id: int) -> np.ndarray:
+    """The nearest rotation to R (SVD); R far from a rotation is a BopError naming the file."""
+    if np.abs(R @ R.T - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+        raise BopError(f"{path}: image {image_id}: cam_R_m2c is not a rotation: {R.reshape(-1).tolist()}")
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
+
+
+def _image_file(folder: Path, image_id: int) -> Path:
+    for suffix in (".png", ".jpg", ".jpeg", ".tif"):
+        path = folder / f"{image_id:06d}{suffix}"
+        if path.is_file():
+            return path
+    return folder / f"{image_id:06d}.png"
+
+
+def read_scene(scene_dir: Path, obj_ids: set[int] | None, skipped: Counter, seen: set[int]) -> list[BopInstance]:
+    """The instances of ``obj_ids`` (all when None) in one scene folder; adds every annotated id to ``seen``."""
+    cameras = _load_json(scene_dir / "scene_camera.json")
+    gts = _load_json(scene_dir / "scene_gt.json")
+    infos = _load_json(scene_dir / "scene_gt_info.json")
+    out = []
+    for key in sorted(gts, key=int):
+        image_id = int(key)
+        seen.update(int(gt["obj_id"]) for gt in gts[key])
+        entries = [(k, gt) for k, gt in enumerate(gts[key]) if obj_ids is None or int(gt["obj_id"]) in obj_ids]
+        if not entries:
+            continue
+        if key not in cameras:
+            raise BopError(f"{scene_dir / 'scene_camera.json'}: no entry for image {image_id} of scene_gt.json")
+        K = check_intrinsics(_matrix(cameras[key].get("cam_K"), scene_dir / "scene_camera.json", "cam_K"),
+                             scene_dir / "scene_camera.json", image_id)
+        info = infos.get(key)
+        if info is None or len(info) != len(gts[key]):
+            raise BopError(f"{scene_dir / 'scene_gt_info.json'}: image {image_id} needs one entry per instance "
+                           f"of scene_gt.json ({len(gts[key])})")
+        rgb = _image_file(scene_dir / "rgb", image_id)
+        for k, gt in entries:
+            mask = scene_dir / "mask_visib" / f"{image_id:06d}_{k:06d}.png"
+            missing = "missing_rgb" if not rgb.is_file() else "missing_mask" if not mask.is_file() else None
+            if missing:
+                if not skipped[missing]:
+                    log.warning("%s: file not found; instance skipped (further such skips are counted)",
+                                rgb if missing == "missing_rgb" else mask)
+                skipped[missing] += 1
+                continue
+            R = check_rotation(_matrix(gt.get("cam_R_m2c"), scene_dir / "scene_gt.json", "cam_R_m2c"),
+                               scene_dir / "scene_gt.json", image_id)
+            out.append(BopInstance(
+                scene=scene_dir.name, image_id=image_id, instance=k, obj_id=int(gt["obj_id"]), K=K, R=R,
+                t_mm=np.asarray(gt.get("cam_t_m2c", [0, 0, 0]), dtype=np.float64).reshape(3),
+                bbox_obj=tuple(int(v) for v in info[k]["bbox_obj"]),
+                bbox_visib=tuple(int(v) for v in info[k]["bbox_visib"]),
+                visib_fract=float(info[k].get("visib_fract", 1.0)), rgb_path=rgb, mask_path=mask))
+    return out
+
+
+def read_bop(root: str | Path, split: str = "test", obj_ids: Iterable[int] | None = None) -> BopRead:
+    """Every usable instance of ``obj_ids`` (all when None) in ``root/split/*/``, sorted by scene, image.
+
+    A requested object with no usable instance is a BopError (a typo in the object list, or
+    the wrong split, must not silently shrink the average over objects).
+    """
+    split_dir = Path(root) / split
+    if not split_dir.is_dir():
+        raise BopError(f"{split_dir}: no such folder (linemod.root must be a BOP dataset folder holding {split}/)")
+    scenes = sorted(p for p in split_dir.iterdir() if p.is_dir())
+    if not scenes:
+        raise BopError(f"{split_dir}: no scene folders")
+    wanted = None if obj_ids is None else set(int(i) for i in obj_ids)
+    result, seen = BopRead([]), set()
+    for scene in scenes:
+        result.instances += read_scene(scene, wanted, result.skipped, seen)
+    found = Counter(i.obj_id for i in result.instances)
+    for obj_id in sorted(wanted or ()):
+        if not found[obj_id]:
+            skips = f" ({dict(result.skipped)} instances skipped for missing files)" if result.skipped else ""
+            raise BopError(f"{split_dir}: object {obj_id} ({object_name(obj_id)}) has no usable image in any "
+                           f"scene_gt.json{skips}; objects annotated: {', '.join(map(str, sorted(seen))) or 'none'}")
+    return result
+
+
+# --- writing: the render's views as a BOP dataset --------------------------------------------
+
+def _mask_box(mask: np.ndarray) -> list[int]:
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    return [int(x), int(y), int(w), int(h)]
+
+
+def export_bop(views_dir: Path, root: Path, obj_ids: Mapping[str, int] | None = None, split: str = "test",
+               meshes: Mapping[str, "trimesh.Trimesh"] | None = None) -> dict[str, int]:
+    """Write the views of ``views_dir`` (the render stage's output) as ``root/split/<obj_id>/``; {object_id: obj_id}.
+
+    One scene per object (as BOP's lm), image id = view number, one instance per image (the
+    object at the origin, so ``cam_R_m2c`` is the view's R and ``cam_t_m2c = -R C`` in mm).
+    Nothing occludes the object: ``mask_visib`` = ``mask`` = the render's mask, ``bbox_obj`` =
+    ``bbox_visib`` = its box (a box that leaves the image is clipped to it, unlike BOP's). ``obj_ids``
+    defaults to 1, 2, ... in object-id order; ``meshes`` (object_id -> the normalised mesh the
+    render drew, ``pipeline.meshsets.load_normalized_mesh``) adds
+    ``models/obj_NNNNNN.ply`` in mm and ``models_info.json``.
+    """
+    table = read_views(Path(views_dir))
+    records = table.select(["object_id", "view", "rgb_png", "mask_png", "depth_png", "R", "K", "cam_pos"]).to_pylist()
+    objects = sorted({r["object_id"] for r in records})
+    obj_ids = dict(obj_ids) if obj_ids is not None else {o: i + 1 for i, o in enumerate(objects)}
+    scenes: dict[str, dict[str, dict]] = {}
+    for r in records:
+        scene_dir = Path(root) / split / f"{obj_ids[r['object_id']]:06d}"
+        doc = scenes.setdefault(str(scene_dir), {"scene_camera": {}, "scene_gt": {}, "scene_gt_info": {}})
+        for sub in ("rgb", "mask", "mask_visib", "depth"):
+            (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+        key, name = str(r["view"]), f"{r['view']:06d}"
+        mask = decode_mask(r["mask_png"])
+        mask_png = encode_png(mask.astype(np.uint8) * 255, 1)  # BOP masks: 8-bit 0 / 255
+        write_atomic(scene_dir / "rgb" / f"{name}.png", r["rgb_png"])
+        write_atomic(scene_dir / "mask" / f"{name}_000000.png", mask_png)
+        write_atomic(scene_dir / "mask_visib" / f"{name}_000000.png", mask_png)
+        if r["depth_png"]:  # uint16 mm at 1000 per unit (pipeline.shards.DEPTH_SCALE): depth_scale 1
+            write_atomic(scene_dir / "depth" / f"{name}.png", r["depth_png"])
+        R = np.asarray(r["R"], dtype=np.float64).reshape(3, 3)
+        t = -R @ np.asarray(r["cam_pos"], dtype=np.float64) * MM_PER_UNIT
+        box, area = _mask_box(mask), int(mask.sum())
+        doc["scene_camera"][key] = {"cam_K": list(map(float, r["K"])), "depth_scale": 1.0}
+        doc["scene_gt"][key] = [{"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t.tolist(),
+                                 "obj_id": obj_ids[r["object_id"]]}]
+        doc["scene_gt_info"][key] = [{"bbox_obj": box, "bbox_visib": box, "px_count_all": area,
+                                      "px_count_visib": area, "px_count_valid": area, "visib_fract": 1.0}]
+    for scene_dir, doc in scenes.items():
+        for name, content in doc.items():
+            write_atomic(Path(scene_dir) / f"{name}.json", json.dumps(content, indent=1) + "\n")
+    if meshes:
+        _export_models(Path(root) / "models", {obj_ids[o]: p for o, p in meshes.items() if o in obj_ids})
+    return obj_ids
+
+
+def _export_models(models_dir: Path, meshes: Mapping[int, "trimesh.Trimesh"]) -> None:
+    models_dir.mkdir(parents=True, exist_ok=True)
+    info = {}
+    for obj_id, mesh in sorted(meshes.items()):
+        mesh = mesh.copy()
+        mesh.apply_scale(MM_PER_UNIT)
+        mesh.export(models_dir / f"obj_{obj_id:06d}.ply")
+        lo, hi = mesh.bounds
+        hull = np.asarray(mesh.convex_hull.vertices)  # the farthest two vertices lie on the hull
+        diameter = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+        info[str(obj_id)] = {"diameter": diameter, **{f"min_{a}": float(v) for a, v in zip("xyz", lo)},
+                             **{f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)}}
+    write_atomic(models_dir / "models_info.json", json.dumps(info, indent=1) + "\n")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Write the render stage's views as a BOP-format dataset.")
+    parser.add_argument("--views", type=Path, default=Path("data/views"), help="render output folder")
+    parser.add_argument("--out", type=Path, required=True, help="BOP dataset folder to write")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--meshes", type=Path, help="mesh index (data/meshes/index.parquet): also write models/")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    meshes = None
+    if args.meshes is not None:
+        import pyarrow.parquet as pq
+
+        from pipeline.meshsets import load_normalized_mesh
+        rows = pq.read_table(args.meshes, columns=["object_id", "mesh_path", "transform", "status"]).to_pylist()
+        meshes = {r["object_id"]: load_normalized_mesh(r["mesh_path"], r["transform"]) for r in rows
+                  if r["status"] == "ok"}
+    ids = export_bop(args.views, args.out, split=args.split, meshes=meshes)
+    log.info("wrote %d objects to %s/%s", len(ids), args.out, args.split)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
