@@ -1,0 +1,351 @@
+"""Real photographs scored like the renders: the ``linemod`` and ``co3d`` sections of ``metrics/eval.json``.
+
+    dvc exp run -S evaluate.linemod.root=/data/bop/lm      # or: python -m pipeline.evaluate
+    dvc exp run -S evaluate.co3d.root=/data/co3d
+
+The photos' pairs are packed into the project's own shard format (``pipeline.shards``, in
+a temporary folder), so the model, the canonical in-plane turn, the crop, the baselines
+and the metrics are exactly those of the ``test`` split (``pipeline.evaluate``,
+``sacpose.preprocess``): nothing here crops, resizes or predicts by itself. What differs
+from the renders is only what the shard holds:
+
+- the stored crop is the photo around the object (``background: keep``; the model crop
+  then shows the photo's own background) or the object alone (``black``, as ``sacpose.predict``
+  does with a mask file); alpha = the dataset's mask;
+- the crop box: LINEMOD's ground-truth ``bbox_obj`` (stored as the view's outline, which the
+  loader boxes), CO3D's mask box; SIFT boxes the mask in both, as on the renders;
+- K is each photo's own; a non-square photo sits on a square canvas at (0, 0), so K is unchanged;
+- no fixed perturbation (no in-plane turn, no pasted background): a photo is scored as taken.
+
+Protocols (protocol.md): LINEMOD pairs two images of one object whose relative angle is
+under ``max_pair_angle_deg`` once each camera's in-plane angle (the first ZXZ Euler angle)
+is zeroed; ``pairs_per_object`` drawn from (seed, object); metrics per object, then their
+mean over objects. CO3D pairs random distinct frames of each sequence (RelPose++),
+``pairs_per_sequence`` from (seed, sequence); metrics over all pairs, and per category.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from pipeline.params import Co3dConfig, LinemodConfig, Params
+from pipeline.shards import (PAIRS_SCHEMA, SCHEMAS, SHARD_SCHEMA_VERSION, VIEWS_SCHEMA, encode_rgba,
+                             schema_fingerprint, write_manifest, write_table)
+from pipeline.splits import stable_int
+from sacpose.metrics import per_group, summarise_errors
+from sacpose.preprocess import mask_outline, rot_z
+
+log = logging.getLogger("pipeline.real_eval")
+SHARD_LIMIT_BYTES = 256 * 2**20  # whole pairing units per shard; Arrow binary offsets are int32 (2 GiB)
+
+
+class RealDataError(ValueError):
+    """A real-image dataset that cannot be scored; the message names the file or setting."""
+
+
+@dataclass(frozen=True)
+class RealView:
+    """One annotated photo of one object, in the project's conventions."""
+
+    unit: str              # what pairs are drawn within: the LINEMOD object, the CO3D sequence
+    group: str             # the per-group rows: object (LINEMOD) or category (CO3D)
+    rgb_path: Path
+    mask_path: Path
+    K: np.ndarray          # (3, 3) pixels, this photo's
+    R: np.ndarray          # (3, 3) world-to-camera, OpenCV axes
+    cam_pos: np.ndarray    # (3,) camera centre in world units (stored, not used for scoring)
+    box: tuple[int, int, int, int] | None = None  # x, y, w, h of the crop box; None: the mask's box
+
+
+# --- pair selection ---------------------------------------------------------------------------
+
+def inplane_angle_deg(R: np.ndarray) -> np.ndarray:
+    """The first ZXZ Euler angle a (...) of R = Rz(a) Rx(b) Rz(c): the camera's turn about its optical axis.
+
+    R's last column is Rz(a) Rx(b) e_z = (sin a sin b, -cos a sin b, cos b), so a =
+    atan2(R[0, 2], -R[1, 2]); looking straight along the model's z axis (sin b = 0) it is 0.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    return np.degrees(np.arctan2(R[..., 0, 2], -R[..., 1, 2]))
+
+
+def zero_inplane(R: np.ndarray) -> np.ndarray:
+    """Rz(-a) R = Rx(b) Rz(c) (..., 3, 3): the same viewing direction without the in-plane turn."""
+    a = inplane_angle_deg(R)
+    turn = np.stack([rot_z(-float(v)) for v in np.ravel(a)]).reshape(np.shape(a) + (3, 3))
+    return turn @ np.asarray(R, dtype=np.float64)
+
+
+def pair_angles_deg(R: np.ndarray) -> np.ndarray:
+    """(V, V) geodesic angles of R[r] R[q]^T, [q, r]."""
+    dR = R[None, :] @ np.swapaxes(R, -1, -2)[:, None]  # [q, r] = R_r @ R_q^T
+    return np.degrees(np.arccos(np.clip((np.trace(dR, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+def draw(candidates: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` rows of ``candidates`` (all of them when fewer) drawn without replacement, in candidate order."""
+    if len(candidates) <= n:
+        return candidates
+    return candidates[np.sort(rng.choice(len(candidates), size=n, replace=False))]
+
+
+def linemod_pairs(R: np.ndarray, n: int, max_angle_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """(P, 2) ordered [query, ref] pairs of distinct views whose in-plane-zeroed angle is below ``max_angle_deg``."""
+    angles = pair_angles_deg(zero_inplane(R))
+    ok = (angles < max_angle_deg) & ~np.eye(len(R), dtype=bool)
+    return draw(np.argwhere(ok), n, rng)
+
+
+def random_pairs(n_views: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(P, 2) ordered [query, ref] pairs of distinct views, ``n`` of them (all when fewer exist)."""
+    q, r = np.nonzero(~np.eye(n_views, dtype=bool))
+    return draw(np.stack([q, r], axis=1), n, rng)
+
+
+def unit_rng(seed: int, name: str, unit: str) -> np.random.Generator:
+    """The draw of one object's or sequence's pairs depends on (seed, dataset, unit) only."""
+    return np.random.default_rng([seed, stable_int(f"real/{name}"), stable_int(unit)])
+
+
+# --- the photos in the shard format -----------------------------------------------------------
+
+def read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise RealDataError(f"{path}: not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        raise RealDataError(f"{path}: not a readable mask")
+    if mask.shape != shape:
+        raise RealDataError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, its image {shape[1]}x{shape[0]}")
+    return mask > 127
+
+
+def box_outline(box: tuple[int, int, int, int]) -> np.ndarray:
+    """(4, 2) pixel corners of a BOP box x, y, w, h: what the loader boxes (as it boxes a mask's outline)."""
+    x, y, w, h = box
+    return np.array([[x, y], [x + w, y], [x, y + h], [x + w, y + h]], dtype=np.float64)
+
+
+def encode_photo(view: RealView, background: str) -> dict[str, Any]:
+    """The view's row of the views table: the crop of the photo that any in-plane turn of the model crop reads."""
+    rgb = read_image(view.rgb_path)
+    mask = read_mask(view.mask_path, rgb.shape[:2])
+    if not mask.any():
+        raise RealDataError(f"{view.mask_path}: the mask has no object pixel")
+    alpha = mask.astype(np.uint8) * 255
+    outline = box_outline(view.box) if view.box is not None else mask_outline(alpha)
+    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    # The model crop turned by any angle is a square of side <= the box diagonal centred on the
+    # box, so it lies within half that diagonal times sqrt(2) of the centre: store that much.
+    centre, reach = (lo + hi) / 2, math.hypot(*(hi - lo)) / math.sqrt(2) + 2
+    h, w = mask.shape
+    x0, y0 = (max(0, int(np.floor(c - reach))) for c in centre)
+    x1, y1 = min(w, int(np.ceil(centre[0] + reach))), min(h, int(np.ceil(centre[1] + reach)))
+    if background == "black":
+        rgb = rgb * mask[..., None].astype(np.uint8)
+    rgba = np.ascontiguousarray(np.dstack([rgb, alpha])[y0:y1, x0:x1])
+    return {"image_size": max(h, w), "x0": x0, "y0": y0, "rgba": encode_rgba(rgba),
+            "R": view.R.reshape(-1).tolist(), "K": view.K.reshape(-1).tolist(),
+            "cam_pos": np.asarray(view.cam_pos, dtype=np.float64).reshape(-1).tolist(),
+            "mask_area": int(mask.sum()), "outline": outline.round().astype(np.int64).reshape(-1).tolist(),
+            "depth": b""}
+
+
+def pack_real(name: str, views: Sequence[RealView], pairs: dict[str, np.ndarray], out_dir: Path,
+              background: str) -> dict[str, Any]:
+    """Write ``pairs`` (unit -> (P, 2) indices into ``views``) as a packed split in ``out_dir``; its manifest.
+
+    Each view used by a pair is stored once; pairs carry no perturbation (no turn, no pasted
+    background). Units are written whole, in sorted order, a shard closing past SHARD_LIMIT_BYTES.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shards: list[dict] = []
+    table_views, table_pairs = defaultdict(list), defaultdict(list)
+    pair_id, size, counts = 0, 0, {"views": 0, "pairs": 0}
+
+    def flush():
+        nonlocal table_views, table_pairs, size
+        if table_views:
+            stem = f"shard-{len(shards):05d}"
+            shards.append({"views": write_table(out_dir / f"{stem}.views.arrow", pa.table(table_views, schema=VIEWS_SCHEMA),
+                                                VIEWS_SCHEMA),
+                           "pairs": write_table(out_dir / f"{stem}.pairs.arrow", pa.table(table_pairs, schema=PAIRS_SCHEMA),
+                                                PAIRS_SCHEMA)})
+        table_views, table_pairs, size = defaultdict(list), defaultdict(list), 0
+
+    for unit in sorted(pairs):
+        chosen = pairs[unit]
+        if not len(chosen):
+            continue
+        row_of = {}
+        for number, i in enumerate(np.unique(chosen)):
+            row_of[int(i)] = len(table_views["object_id"])
+            encoded = encode_photo(views[i], background)
+            size += len(encoded["rgba"])
+            for key, value in {"object_id": unit, "category": views[i].group, "view": number, **encoded}.items():
+                table_views[key].append(value)
+        view_number = {i: n for n, i in enumerate(np.unique(chosen))}
+        for q, r in chosen:
+            dR = views[r].R @ views[q].R.T
+            angle = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+            row = {"pair_id": pair_id, "object_id": unit, "category": views[q].group, "query": row_of[int(q)],
+                   "ref": row_of[int(r)], "query_view": view_number[q], "ref_view": view_number[r],
+                   "dR": dR.reshape(-1).tolist(), "angle_deg": angle, "query_theta_deg": 0.0, "ref_theta_deg": 0.0,
+                   "query_bg": 0, "ref_bg": 0, "query_bg_seed": 0, "ref_bg_seed": 0}
+            for key, value in row.items():
+                table_pairs[key].append(value)
+            pair_id += 1
+        counts["views"] += len(row_of)
+        counts["pairs"] += len(chosen)
+        if size > SHARD_LIMIT_BYTES:
+            flush()
+    flush()
+    if not shards:
+        raise RealDataError(f"{name}: no pair to score (every object or sequence has fewer than two usable views)")
+    manifest = {"schema_version": SHARD_SCHEMA_VERSION, "split": name, "split_digest": "",
+                "schemas": {kind: schema_fingerprint(schema) for kind, schema in SCHEMAS.items()},
+                "categories": sorted({v.group for v in views}), "objects": sorted(u for u in pairs if len(pairs[u])),
+                "counts": {**counts, "shards": len(shards)}, "shards": shards, "backgrounds": None}
+    write_manifest(out_dir / "manifest.json", manifest)
+    return manifest
+
+
+# --- scoring ----------------------------------------------------------------------------------
+
+def mean_over_groups(groups: dict[str, dict], thresholds: Sequence[float]) -> dict:
+    """The protocol's average: each metric (mAE, median, Acc@k) per group, then their mean over groups."""
+    scored = [g for g in groups.values() if g["pairs"]]
+    keys = ["mae_deg", "median_deg"] + [k for k in scored[0] if k.startswith("acc")] if scored else []
+    return {"pairs": int(sum(g["pairs"] for g in scored)), **{k: float(np.mean([g[k] for g in scored])) for k in keys}}
+
+
+def score_split(name: str, split_dir: Path, models: dict, params: Params, device, per: str,
+                average_over_groups: bool) -> tuple[dict, list[dict]]:
+    """{method: summary with per-``per`` rows} and the prediction rows, on a packed split of photos.
+
+    The model and baselines run through ``pipeline.evaluate`` exactly as on the test split.
+    """
+    from pipeline import evaluate as ev  # evaluate imports this module inside run(): no import cycle
+    from pipeline.loader import PairDataset
+
+    dataset = PairDataset(split_dir, params.model.image_size, augment=False, seed=params.pack.seed)
+    dR_gt = ev.ground_truth(dataset)
+    gt_angle = ev.score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
+    methods = {method: ev.run_model(model, split_dir, params, device) for method, model in models.items()}
+    if "identity" in params.evaluate.baselines:
+        methods["identity"] = ev.MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
+    if "canonical" in params.evaluate.baselines:
+        methods["canonical"] = ev.run_canonical(dataset)
+    if "sift" in params.evaluate.baselines:
+        methods["sift"] = ev.run_sift(dataset, params.evaluate.seed)
+    thresholds = params.evaluate.thresholds_deg
+    groups = dataset.pairs["category"]
+    section, rows = {}, []
+    for method, result in methods.items():
+        errors = ev.score(dR_gt, result.dR)
+        by_group = per_group(errors, groups, thresholds)
+        overall = mean_over_groups(by_group, thresholds) if average_over_groups else summarise_errors(errors, thresholds)
+        section[method] = {**overall, f"per_{per}": by_group, "fallback_pairs": result.fallbacks}
+        log.info("%s %-9s pairs %d  mAE %.1f  Acc@15 %.3f  Acc@30 %.3f  (%.1f s)", name, method, overall["pairs"],
+                 overall.get("mae_deg") or float("nan"), overall.get("acc15") or 0.0, overall.get("acc30") or 0.0,
+                 result.seconds)
+        for i in range(len(dataset)):
+            rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
+                         "object_id": dataset.pairs["object_id"][i], "category": groups[i],
+                         "dR_gt": dR_gt[i].reshape(-1).tolist(), "dR_pred": np.asarray(result.dR[i]).reshape(-1).tolist(),
+                         "gt_angle_deg": float(gt_angle[i]), "error_deg": float(errors[i]),
+                         "confidence": None if result.confidence is None else float(result.confidence[i])})
+    return section, rows
+
+
+# --- the two datasets -------------------------------------------------------------------------
+
+def linemod_views(cfg: LinemodConfig) -> tuple[list[RealView], dict]:
+    """The instances of the configured objects as views, and what was read (for the section's protocol)."""
+    from pipeline.bop import object_name, read_bop, resolve_object_ids
+
+    read = read_bop(cfg.root, cfg.split, resolve_object_ids(cfg.objects))
+    views = [RealView(unit=object_name(i.obj_id), group=object_name(i.obj_id), rgb_path=i.rgb_path,
+                      mask_path=i.mask_path, K=i.K, R=i.R, cam_pos=-i.R.T @ i.t_mm, box=i.bbox_obj)
+             for i in read.instances]
+    return views, {"instances": len(views), "skipped": dict(sorted(read.skipped.items()))}
+
+
+def linemod_pairs_by_object(views: Sequence[RealView], cfg: LinemodConfig) -> dict[str, np.ndarray]:
+    """unit -> (P, 2) indices into ``views``: the paper's LINEMOD pairs of each object."""
+    by_unit = _indices_by_unit(views)
+    out = {}
+    for unit, index in by_unit.items():
+        R = np.stack([views[i].R for i in index])
+        out[unit] = index[linemod_pairs(R, cfg.pairs_per_object, cfg.max_pair_angle_deg, unit_rng(cfg.seed, "linemod", unit))]
+    return out
+
+
+def co3d_pairs_by_sequence(views: Sequence[RealView], cfg: Co3dConfig) -> dict[str, np.ndarray]:
+    """unit (sequence) -> (P, 2) indices into ``views``: RelPose++'s random frame pairs."""
+    return {unit: index[random_pairs(len(index), cfg.pairs_per_sequence, unit_rng(cfg.seed, "co3d", unit))]
+            for unit, index in _indices_by_unit(views).items()}
+
+
+def _indices_by_unit(views: Sequence[RealView]) -> dict[str, np.ndarray]:
+    by_unit: dict[str, list[int]] = defaultdict(list)
+    for i, view in enumerate(views):
+        by_unit[view.unit].append(i)
+    return {u: np.asarray(v) for u, v in sorted(by_unit.items())}
+
+
+def _section(name: str, views, pairs, background: str, models, params, device, per: str, average: bool,
+             protocol: dict) -> tuple[dict, list[dict]]:
+    with tempfile.TemporaryDirectory(prefix=f"sacpose-{name}-") as tmp:
+        manifest = pack_real(name, views, pairs, Path(tmp), background)
+        section, rows = score_split(name, Path(tmp), models, params, device, per, average)
+    counts = manifest["counts"]
+    section = {"protocol": {**protocol, "views_scored": counts["views"], "pairs": counts["pairs"]}, **section}
+    return section, rows
+
+
+def linemod_section(cfg: LinemodConfig, models: dict, params: Params, device) -> tuple[dict, list[dict]]:
+    views, read = linemod_views(cfg)
+    pairs = linemod_pairs_by_object(views, cfg)
+    protocol = {"dataset": "BOP", "root": str(cfg.root), "split": cfg.split, "objects": list(cfg.objects),
+                "pairs_per_object": cfg.pairs_per_object, "max_pair_angle_deg": cfg.max_pair_angle_deg,
+                "seed": cfg.seed, "background": cfg.background, "crop": "bbox_obj",
+                "average": "per object, then the mean over objects", **read}
+    return _section("linemod", views, pairs, cfg.background, models, params, device, "object", True, protocol)
+
+
+def co3d_section(cfg: Co3dConfig, models: dict, params: Params, device) -> tuple[dict, list[dict]]:
+    from pipeline.co3d import read_co3d
+
+    views, read = read_co3d(cfg.root, cfg.categories, cfg.sequences_per_category, cfg.seed)
+    pairs = co3d_pairs_by_sequence(views, cfg)
+    protocol = {"dataset": "CO3D v2", "root": str(cfg.root), "categories": list(cfg.categories),
+                "pairs_per_sequence": cfg.pairs_per_sequence, "sequences_per_category": cfg.sequences_per_category,
+                "seed": cfg.seed, "background": cfg.background, "crop": "mask box",
+                "average": "over all pairs", **read}
+    return _section("co3d", views, pairs, cfg.background, models, params, device, "category", False, protocol)
+
+
+def real_sections(models: dict, params: Params, device) -> dict[str, tuple[dict, list[dict]]]:
+    """{"linemod": (section, rows), "co3d": ...} for each dataset whose root is set; {} when none is."""
+    out = {}
+    if params.evaluate.linemod.root is not None:
+        out["linemod"] = linemod_section(params.evaluate.linemod, models, params, device)
+    if params.evaluate.co3d.root is not None:
+        out["co3d"] = co3d_section(params.evaluate.co3d, models, params, device)
+    return out
+
