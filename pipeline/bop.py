@@ -82,8 +82,13 @@ class BopRead:
 
 
 def object_name(obj_id: int) -> str:
-    """``cat`` for LINEMOD's id 6; other ids as ``obj_000042``."""
+    """``cat`` for LINEMOD's id 6; other ids as ``obj_000042`` (LINEMOD's names only fit LINEMOD)."""
     return LM_OBJECTS.get(obj_id, f"obj_{obj_id:06d}")
+
+
+def object_label(name: str) -> str:
+    """How an entry of ``linemod.objects`` labels its rows: a name as given, an id as ``obj_000006``."""
+    return f"obj_{int(name):06d}" if name.isdigit() else name
 
 
 def resolve_object_ids(names: Iterable[str]) -> list[int]:
@@ -204,7 +209,7 @@ def read_bop(root: str | Path, split: str = "test", obj_ids: Iterable[int] | Non
     for obj_id in sorted(wanted or ()):
         if not found[obj_id]:
             skips = f" ({dict(result.skipped)} instances skipped for missing files)" if result.skipped else ""
-            raise BopError(f"{split_dir}: object {obj_id} ({object_name(obj_id)}) has no usable image in any "
+            raise BopError(f"{split_dir}: object {obj_id} has no usable image in any "
                            f"scene_gt.json{skips}; objects annotated: {', '.join(map(str, sorted(seen))) or 'none'}")
     return result
 

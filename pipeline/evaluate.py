@@ -209,6 +209,9 @@ def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
                      summary["acc15"] or 0.0, summary["acc30"] or 0.0)
+    from pipeline.real_eval import real_sections  # it scores with this module's functions: imported here, no cycle
+    for section, (summary, section_rows) in real_sections(models, params, device).items():  # {} unless a root is set
+        report[section], rows = summary, rows + section_rows
     METRICS.mkdir(parents=True, exist_ok=True)
     (METRICS / "eval.json").write_text(json.dumps(report, indent=1, sort_keys=False))
     pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), METRICS / "predictions.parquet")

@@ -12,8 +12,10 @@ from the renders is only what the shard holds:
 - the stored crop is the photo around the object (``background: keep``; the model crop
   then shows the photo's own background) or the object alone (``black``, as ``sacpose.predict``
   does with a mask file); alpha = the dataset's mask;
-- the crop box: LINEMOD's ground-truth ``bbox_obj`` (stored as the view's outline, which the
-  loader boxes), CO3D's mask box; SIFT boxes the mask in both, as on the renders;
+- the crop box: the square box around the dataset's ground-truth mask (LINEMOD's ``mask_visib``,
+  whose box is BOP's ``bbox_visib``; CO3D's mask), after the model's canonical turn, exactly as in
+  training and in ``sacpose.predict`` (boxing the turned ``bbox_obj`` corners instead would
+  give a looser crop than any the model saw); SIFT boxes the mask too;
 - K is each photo's own; a non-square photo sits on a square canvas at (0, 0), so K is unchanged;
 - no fixed perturbation (no in-plane turn, no pasted background): a photo is scored as taken.
 
@@ -63,7 +65,6 @@ class RealView:
     K: np.ndarray          # (3, 3) pixels, this photo's
     R: np.ndarray          # (3, 3) world-to-camera, OpenCV axes
     cam_pos: np.ndarray    # (3,) camera centre in world units (stored, not used for scoring)
-    box: tuple[int, int, int, int] | None = None  # x, y, w, h of the crop box; None: the mask's box
 
 
 # --- pair selection ---------------------------------------------------------------------------
@@ -134,12 +135,6 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return mask > 127
 
 
-def box_outline(box: tuple[int, int, int, int]) -> np.ndarray:
-    """(4, 2) pixel corners of a BOP box x, y, w, h: what the loader boxes (as it boxes a mask's outline)."""
-    x, y, w, h = box
-    return np.array([[x, y], [x + w, y], [x, y + h], [x + w, y + h]], dtype=np.float64)
-
-
 def encode_photo(view: RealView, background: str) -> dict[str, Any]:
     """The view's row of the views table: the crop of the photo that any in-plane turn of the model crop reads."""
     rgb = read_image(view.rgb_path)
@@ -147,11 +142,13 @@ def encode_photo(view: RealView, background: str) -> dict[str, Any]:
     if not mask.any():
         raise RealDataError(f"{view.mask_path}: the mask has no object pixel")
     alpha = mask.astype(np.uint8) * 255
-    outline = box_outline(view.box) if view.box is not None else mask_outline(alpha)
+    outline = mask_outline(alpha)  # the loader boxes it: unturned, that box is BOP's bbox_visib
     lo, hi = outline.min(axis=0), outline.max(axis=0)
-    # The model crop turned by any angle is a square of side <= the box diagonal centred on the
-    # box, so it lies within half that diagonal times sqrt(2) of the centre: store that much.
-    centre, reach = (lo + hi) / 2, math.hypot(*(hi - lo)) / math.sqrt(2) + 2
+    # Store every pixel the model crop can read under any in-plane turn (with `keep`, the photo's
+    # own background fills the crop's padding). Turned, the mask lies within d/2 of the turned box
+    # centre (d = the box diagonal); the square crop spans at most d/2 along the mask's long side
+    # and d (the padded short side) along the other: all within hypot(d/2, d) of that centre.
+    centre, reach = (lo + hi) / 2, math.hypot(0.5, 1.0) * math.hypot(*(hi - lo)) + 2
     h, w = mask.shape
     x0, y0 = (max(0, int(np.floor(c - reach))) for c in centre)
     x1, y1 = min(w, int(np.ceil(centre[0] + reach))), min(h, int(np.ceil(centre[1] + reach)))
@@ -276,11 +273,13 @@ def score_split(name: str, split_dir: Path, models: dict, params: Params, device
 
 def linemod_views(cfg: LinemodConfig) -> tuple[list[RealView], dict]:
     """The instances of the configured objects as views, and what was read (for the section's protocol)."""
-    from pipeline.bop import object_name, read_bop, resolve_object_ids
+    from pipeline.bop import object_label, read_bop, resolve_object_ids
 
-    read = read_bop(cfg.root, cfg.split, resolve_object_ids(cfg.objects))
-    views = [RealView(unit=object_name(i.obj_id), group=object_name(i.obj_id), rgb_path=i.rgb_path,
-                      mask_path=i.mask_path, K=i.K, R=i.R, cam_pos=-i.R.T @ i.t_mm, box=i.bbox_obj)
+    ids = resolve_object_ids(cfg.objects)
+    label = {obj_id: object_label(name) for obj_id, name in zip(ids, cfg.objects)}
+    read = read_bop(cfg.root, cfg.split, ids)
+    views = [RealView(unit=label[i.obj_id], group=label[i.obj_id], rgb_path=i.rgb_path,
+                      mask_path=i.mask_path, K=i.K, R=i.R, cam_pos=-i.R.T @ i.t_mm)
              for i in read.instances]
     return views, {"instances": len(views), "skipped": dict(sorted(read.skipped.items()))}
 
@@ -323,7 +322,7 @@ def linemod_section(cfg: LinemodConfig, models: dict, params: Params, device) ->
     pairs = linemod_pairs_by_object(views, cfg)
     protocol = {"dataset": "BOP", "root": str(cfg.root), "split": cfg.split, "objects": list(cfg.objects),
                 "pairs_per_object": cfg.pairs_per_object, "max_pair_angle_deg": cfg.max_pair_angle_deg,
-                "seed": cfg.seed, "background": cfg.background, "crop": "bbox_obj",
+                "seed": cfg.seed, "background": cfg.background, "crop": "mask_visib box (bbox_visib)",
                 "average": "per object, then the mean over objects", **read}
     return _section("linemod", views, pairs, cfg.background, models, params, device, "object", True, protocol)
 

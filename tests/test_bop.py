@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.bop import BopError, export_bop, object_name, read_bop, resolve_object_ids
+from pipeline.bop import BopError, export_bop, object_label, object_name, read_bop, resolve_object_ids
 from tests.real_fixtures import intrinsics, rendered, rotation  # noqa: F401 - rendered is a fixture
 
 
@@ -61,6 +61,7 @@ def test_models_are_written_in_millimetres(bop):
 def test_object_filter_and_names():
     assert resolve_object_ids(["cat", "benchvise", "cam", "driller", "duck"]) == [6, 2, 4, 8, 9]
     assert resolve_object_ids(["12"]) == [12] and object_name(12) == "holepuncher" and object_name(42) == "obj_000042"
+    assert object_label("cat") == "cat" and object_label("6") == "obj_000006"
     with pytest.raises(BopError, match="'kettle'"):
         resolve_object_ids(["kettle"])
 
@@ -77,7 +78,7 @@ def test_missing_scene_gt_is_an_error_naming_the_file(broken):
 
 
 def test_object_without_images_is_an_error_naming_it(broken):
-    with pytest.raises(BopError, match=r"object 7 \(cup\) has no usable image.*objects annotated: 1, 2, 3"):
+    with pytest.raises(BopError, match=r"object 7 has no usable image.*objects annotated: 1, 2, 3"):
         read_bop(broken, "test", [1, 7])
 
 
