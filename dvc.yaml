@@ -92,6 +92,12 @@ stages:
       - data/shards/val
       - pipeline/evaluate.py
       - pipeline/loader.py
+      # real photographs (evaluate.linemod / evaluate.co3d): their readers and protocols. The
+      # datasets themselves are params (their roots), not deps: DVC does not hash a user's download.
+      - pipeline/real_eval.py
+      - pipeline/bop.py
+      - pipeline/co3d.py
+      - pipeline/shards.py
       - sacpose
     params:
       - evaluate
