@@ -123,6 +123,7 @@ stages:
       - dvclive/plots/metrics
       - pipeline/report.py
       - pipeline/loader.py
+      - pipeline/real_eval.py  # the paper's LINEMOD / CO3D rows shown beside the real-image sections
     params:
       - evaluate.seed
       - train.log_every_steps

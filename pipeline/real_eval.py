@@ -50,6 +50,15 @@ log = logging.getLogger("pipeline.real_eval")
 SHARD_LIMIT_BYTES = 256 * 2**20  # whole pairing units per shard; Arrow binary offsets are int32 (2 GiB)
 
 
+# The paper's table (protocol.md): mAE (deg), Acc@30 (%), Acc@15 (%) per method, on each dataset.
+PUBLISHED = {
+    "linemod": {"SAC-Pose": (27.2, 76.2, 41.8), "DVMNet": (36.8, 55.1, 23.8), "3DAHV": (41.7, 61.5, 29.9),
+                "SuperGlue": (64.8, 26.2, 14.3)},
+    "co3d": {"SAC-Pose": (14.2, 93.6, 80.2), "DVMNet": (19.9, 85.9, 62.3), "3DAHV": (28.5, 83.5, 71.0),
+             "SuperGlue": (67.2, 45.2, 37.7)},
+}
+
+
 class RealDataError(ValueError):
     """A real-image dataset that cannot be scored; the message names the file or setting."""
 

@@ -7,8 +7,9 @@ reference, masks), ``qualitative_<category>.png`` (the paper's figure: the query
 pose drawn as axis arrows, ground truth in blue, prediction in green, R_query = dR^T R_ref,
 for the best, median and worst pair of each unseen category), ``curves_test.png``
 (accuracy vs threshold, error vs angle), ``learning_curve.png`` (train-subset and validation
-mAE per epoch, from dvclive) and ``index.html`` (the metrics table and these
-images; open it with any browser, no server).
+mAE per epoch, from dvclive) and ``index.html`` (the metrics table, the per-object tables of
+the real-image sections ``linemod`` / ``co3d`` when eval.json has them, and these images;
+open it with any browser, no server).
 """
 from __future__ import annotations
 
@@ -128,11 +129,43 @@ def metrics_table(report: dict) -> str:
     cells = []
     for split, methods in report.items():
         for method, s in methods.items():
+            if method == "protocol":  # a real-image section's settings: in real_tables
+                continue
             values = [s["pairs"], f"{s['mae_deg']:.1f}", f"{s['median_deg']:.1f}", f"{s['acc15']:.3f}",
                       f"{s['acc30']:.3f}"]
             cells.append(f"<tr><td>{html.escape(split)}</td><td>{html.escape(method)}</td>"
                          + "".join(f"<td>{v}</td>" for v in values) + "</tr>")
     return f"<table id=\"metrics\">{head}{''.join(cells)}</table>"
+
+
+def real_tables(report: dict) -> str:
+    """HTML per real-image section of eval.json (linemod, co3d): its protocol, per-object (or
+    per-category) mAE / Acc@30 of each method, and the paper's published rows beside them."""
+    from pipeline.real_eval import PUBLISHED
+
+    parts = []
+    for name in ("linemod", "co3d"):
+        section = report.get(name)
+        if not section:
+            continue
+        methods = [m for m in section if m != "protocol"]
+        per = "per_object" if "per_object" in section[methods[0]] else "per_category"
+        groups = list(section[methods[0]][per])
+        head = "<tr><th>method</th>" + "".join(f"<th>{html.escape(g)}<br>mAE / Acc@30</th>" for g in groups) + \
+               f"<th>{html.escape(section['protocol'].get('average', 'all'))}<br>mAE / Acc@30 / Acc@15</th></tr>"
+        rows = []
+        for method in methods:
+            s = section[method]
+            cells = [f"{s[per][g]['mae_deg']:.1f} / {100 * s[per][g]['acc30']:.1f}" for g in groups]
+            cells.append(f"{s['mae_deg']:.1f} / {100 * s['acc30']:.1f} / {100 * s['acc15']:.1f}")
+            rows.append(f"<tr><td>{html.escape(method)}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+        for method, (mae, acc30, acc15) in PUBLISHED[name].items():
+            rows.append(f"<tr><td>{html.escape(method)} (paper)</td>" + "<td></td>" * len(groups) +
+                        f"<td>{mae:.1f} / {acc30:.1f} / {acc15:.1f}</td></tr>")
+        protocol = ", ".join(f"{k}: {v}" for k, v in section["protocol"].items())
+        parts.append(f"<h2>{html.escape(name)}: real photographs</h2><p>{html.escape(protocol)}</p>"
+                     f"<table id=\"{name}\">{head}{''.join(rows)}</table>")
+    return "".join(parts)
 
 
 def write_page(report: dict, images: dict[str, Path]) -> Path:
@@ -145,6 +178,7 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
 <body><h1>SAC-Pose: relative rotation on unseen categories</h1>
 <p>test = unseen categories, val = seen categories. Pose arrows: ground truth blue, prediction green.</p>
 {metrics_table(report)}
+{real_tables(report)}
 {figures}
 </body></html>
 """

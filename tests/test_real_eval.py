@@ -249,3 +249,15 @@ def test_the_stored_crop_holds_every_pixel_the_turned_model_crop_reads(tmp_path,
     got, _, _ = prepare_view(crop, 32, stored["image_size"], turn, None, (stored["x0"], stored["y0"]), principal,
                              outline, uint8=True)
     assert np.array_equal(got.numpy(), expected.numpy())
+
+
+def test_the_report_page_shows_both_sections(scored, tmp_path, monkeypatch):
+    from pipeline import report
+    monkeypatch.setattr(report, "REPORTS", tmp_path)
+    page = report.write_page(scored["eval"], {}).read_text()
+    section = scored["eval"]["linemod"]
+    assert '<table id="linemod">' in page and '<table id="co3d">' in page
+    assert "obj_000002<br>" in page and "SAC-Pose (paper)</td>" in page and "27.2 / 76.2 / 41.8" in page
+    sift = section["sift"]
+    assert f"{sift['mae_deg']:.1f} / {100 * sift['acc30']:.1f} / {100 * sift['acc15']:.1f}" in page
+    assert f"<td>linemod</td><td>identity</td><td>{section['identity']['pairs']}</td>" in page  # the main table too
