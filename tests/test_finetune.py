@@ -1,0 +1,63 @@
+"""Fine-tuning on LINEMOD's training objects: continues from a model file on the fixture's photos,
+and refuses objects the linemod section scores."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pipeline.bop import export_bop
+from pipeline.config import to_mapping
+from pipeline.finetune import finetune
+from pipeline.params import parse_params
+from pipeline.real_eval import RealDataError, real_sections
+from sacpose.checkpoint import load_model, save_model
+from sacpose.config import LossConfig
+from sacpose.model import SACPose
+from sacpose.training import weights_digest
+from tests.real_fixtures import rendered  # noqa: F401 - a fixture
+from tests.test_real_eval import TINY
+
+
+@pytest.fixture(scope="module")
+def setup(rendered, tmp_path_factory):
+    base = tmp_path_factory.mktemp("finetune")
+    export_bop(rendered["views"], base / "lm")
+    torch.manual_seed(0)
+    save_model(base / "init.pt", SACPose(TINY, LossConfig()), {"model": to_mapping(TINY), "loss": to_mapping(LossConfig())})
+    params = parse_params({"train": {"epochs": 1, "batch_size": 4, "device": "cpu", "warmup_steps": 1},
+                           "evaluate": {"linemod": {"root": str(base / "lm"), "objects": ["3"], "pairs_per_object": 4}}})
+    return base, params
+
+
+def test_finetuning_continues_from_the_model_and_is_scored_beside_it(setup):
+    base, params = setup
+    out = finetune(params, str(base / "lm"), ("1", "2"), base / "init.pt", base / "sacpose_lm.pt")
+    tuned, meta = load_model(out)
+    init, _ = load_model(base / "init.pt")
+    assert meta["finetuned_from"] == str(base / "init.pt") and meta["finetune"]["objects"] == ["1", "2"]
+    assert meta["finetune"]["pairs"] == sum(min(4, n) for n in _candidates(params, base))
+    assert tuned.cfg == init.cfg and weights_digest(tuned) != weights_digest(init)
+    sections = real_sections({"sacpose": init, "sacpose_lm": tuned}, params, torch.device("cpu"))
+    section = sections["linemod"][0]
+    assert list(section["sacpose_lm"]["per_object"]) == ["obj_000003"]  # scored only on the held-out object
+    assert section["sacpose_lm"]["mae_deg"] != section["sacpose"]["mae_deg"]
+
+
+def _candidates(params, base):
+    """Ordered pairs of each training object's views under the 90 deg limit (in-plane zeroed)."""
+    import numpy as np
+    from pipeline.bop import read_bop
+    from pipeline.real_eval import pair_angles_deg, zero_inplane
+    counts = []
+    for obj_id in (1, 2):
+        R = np.stack([i.R for i in read_bop(base / "lm", "test", [obj_id]).instances])
+        angles = pair_angles_deg(zero_inplane(R))
+        counts.append(int((angles[~np.eye(len(R), dtype=bool)] < params.evaluate.linemod.max_pair_angle_deg).sum()))
+    return counts
+
+
+def test_tuning_on_a_held_out_object_is_refused(setup):
+    base, params = setup
+    with pytest.raises(RealDataError, match=r"objects \[3\] are also evaluate.linemod.objects"):
+        finetune(params, str(base / "lm"), ("2", "3"), base / "init.pt", base / "bad.pt")
+    assert not (base / "bad.pt").exists()
