@@ -50,7 +50,8 @@ def finetune(params: Params, root: str, objects: tuple[str, ...], init: Path, ou
     seed_everything(params.train.seed, params.train.deterministic)
     background_p = params.train.augment_background_p if cfg.background == "black" else 0.0
     with tempfile.TemporaryDirectory(prefix="sacpose-finetune-") as tmp:
-        manifest = pack_real("train", views, pairs, Path(tmp) / "train", cfg.background)
+        # any_turn: the augmentation turns each photo by any angle, so store what any turn's crop reads
+        manifest = pack_real("train", views, pairs, Path(tmp) / "train", cfg.background, any_turn=True)
         log.info("fine-tuning %s on %d pairs of %d photos of %s (%s skipped)", init, manifest["counts"]["pairs"],
                  manifest["counts"]["views"], ", ".join(objects), read["skipped"] or "none")
         loader = make_loader(Path(tmp) / "train", model.cfg.image_size, params.train.batch_size,

@@ -44,7 +44,7 @@ from pipeline.shards import (PAIRS_SCHEMA, SCHEMAS, SHARD_SCHEMA_VERSION, VIEWS_
                              schema_fingerprint, write_manifest, write_table)
 from pipeline.splits import stable_int
 from sacpose.metrics import per_group, summarise_errors
-from sacpose.preprocess import mask_outline, rot_z
+from sacpose.preprocess import canonical_turn_deg, crop_transform, mask_outline, rot_z
 
 log = logging.getLogger("pipeline.real_eval")
 SHARD_LIMIT_BYTES = 256 * 2**20  # whole pairing units per shard; Arrow binary offsets are int32 (2 GiB)
@@ -144,44 +144,88 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return mask > 127
 
 
-def encode_photo(view: RealView, background: str) -> dict[str, Any]:
-    """The view's row of the views table: the crop of the photo that any in-plane turn of the model crop reads."""
+MAX_BOX_PX = 448  # a photo whose object box is larger is stored downscaled: twice the paper's 224 input
+
+
+def downscale(rgb: np.ndarray, mask: np.ndarray, K: np.ndarray, box_side: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The photo, mask and K at a scale where the object's box is at most MAX_BOX_PX (unchanged if it is).
+
+    Pixel corners scale with the image, so K' = diag(sx, sy, 1) K for the sizes cv2 resizes to.
+    """
+    if box_side <= MAX_BOX_PX:
+        return rgb, mask, K
+    h, w = mask.shape
+    size = (max(1, round(w * MAX_BOX_PX / box_side)), max(1, round(h * MAX_BOX_PX / box_side)))
+    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    mask = cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 128
+    return rgb, mask, np.diag([size[0] / w, size[1] / h, 1.0]) @ K
+
+
+def read_region(outline: np.ndarray, image_size: int, principal: tuple[float, float], turns: Sequence[float],
+                shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the photo pixels the square model crop reads at each of ``turns`` (clipped).
+
+    The crop at a turn is ``crop_transform``'s square; its corners mapped back to the photo bound
+    it (one pixel more for bilinear sampling).
+    """
+    corners = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    points = [(np.linalg.inv(crop_transform(outline, 1, image_size, t, principal)) @ corners.T)[:2].T for t in turns]
+    lo, hi = np.concatenate(points).min(axis=0), np.concatenate(points).max(axis=0)
+    h, w = shape
+    return (max(0, int(np.floor(lo[0])) - 1), max(0, int(np.floor(lo[1])) - 1),
+            min(w, int(np.ceil(hi[0])) + 1), min(h, int(np.ceil(hi[1])) + 1))
+
+
+def encode_photo(view: RealView, background: str, any_turn: bool = False) -> dict[str, Any]:
+    """The view's row of the views table: the part of the photo the model crop reads, and its annotations.
+
+    Stored: the pixels the crop reads unturned (identity, SIFT) and at the photo's canonical
+    turn (a ``canonical_inplane`` model), or, with ``any_turn`` (training, whose augmentation
+    turns by any angle), within the radius any turn can reach. With ``keep`` the photo's own
+    background fills the crop's padding, so the region matters; with ``black`` it is black anyway.
+    """
     rgb = read_image(view.rgb_path)
     mask = read_mask(view.mask_path, rgb.shape[:2])
     if not mask.any():
         raise RealDataError(f"{view.mask_path}: the mask has no object pixel")
-    alpha = mask.astype(np.uint8) * 255
-    outline = mask_outline(alpha)  # the loader boxes it: unturned, that box is BOP's bbox_visib
-    lo, hi = outline.min(axis=0), outline.max(axis=0)
-    # Store every pixel the model crop can read under any in-plane turn (with `keep`, the photo's
-    # own background fills the crop's padding). Turned, the mask lies within d/2 of the turned box
-    # centre (d = the box diagonal); the square crop spans at most d/2 along the mask's long side
-    # and d (the padded short side) along the other: all within hypot(d/2, d) of that centre.
-    centre, reach = (lo + hi) / 2, math.hypot(0.5, 1.0) * math.hypot(*(hi - lo)) + 2
-    h, w = mask.shape
-    x0, y0 = (max(0, int(np.floor(c - reach))) for c in centre)
-    x1, y1 = min(w, int(np.ceil(centre[0] + reach))), min(h, int(np.ceil(centre[1] + reach)))
+    rows, cols = np.nonzero(mask)
+    rgb, mask, K = downscale(rgb, mask, view.K, float(max(np.ptp(rows), np.ptp(cols)) + 1))
     if background == "black":
         rgb = rgb * mask[..., None].astype(np.uint8)
-    rgba = np.ascontiguousarray(np.dstack([rgb, alpha])[y0:y1, x0:x1])
-    return {"image_size": max(h, w), "x0": x0, "y0": y0, "rgba": encode_rgba(rgba),
-            "R": view.R.reshape(-1).tolist(), "K": view.K.reshape(-1).tolist(),
+    alpha = mask.astype(np.uint8) * 255
+    rgba = np.dstack([rgb, alpha])
+    outline = mask_outline(alpha)  # the loader boxes it: unturned, that box is BOP's bbox_visib
+    h, w = mask.shape
+    principal = (float(K[0, 2]), float(K[1, 2]))
+    if any_turn:
+        # Turned, the mask lies within d/2 of the turned box centre (d = the box diagonal); the square
+        # crop spans at most d/2 along the mask's long side and d along the padded one.
+        lo, hi = outline.min(axis=0), outline.max(axis=0)
+        centre, reach = (lo + hi) / 2, math.hypot(0.5, 1.0) * math.hypot(*(hi - lo)) + 2
+        x0, y0 = (max(0, int(np.floor(c - reach))) for c in centre)
+        x1, y1 = min(w, int(np.ceil(centre[0] + reach))), min(h, int(np.ceil(centre[1] + reach)))
+    else:
+        x0, y0, x1, y1 = read_region(outline, max(h, w), principal, (0.0, canonical_turn_deg(rgba)), (h, w))
+    return {"image_size": max(h, w), "x0": x0, "y0": y0, "rgba": encode_rgba(np.ascontiguousarray(rgba[y0:y1, x0:x1])),
+            "R": view.R.reshape(-1).tolist(), "K": K.reshape(-1).tolist(),
             "cam_pos": np.asarray(view.cam_pos, dtype=np.float64).reshape(-1).tolist(),
             "mask_area": int(mask.sum()), "outline": outline.round().astype(np.int64).reshape(-1).tolist(),
             "depth": b""}
 
 
 def pack_real(name: str, views: Sequence[RealView], pairs: dict[str, np.ndarray], out_dir: Path,
-              background: str) -> dict[str, Any]:
+              background: str, first_pair_id: int = 0, any_turn: bool = False) -> dict[str, Any]:
     """Write ``pairs`` (unit -> (P, 2) indices into ``views``) as a packed split in ``out_dir``; its manifest.
 
-    Each view used by a pair is stored once; pairs carry no perturbation (no turn, no pasted
-    background). Units are written whole, in sorted order, a shard closing past SHARD_LIMIT_BYTES.
+    Each view used by a pair is stored once (:func:`encode_photo`); pairs carry no perturbation
+    (no turn, no pasted background) and ids from ``first_pair_id`` on. Units are written whole,
+    in sorted order, a shard closing past SHARD_LIMIT_BYTES.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     shards: list[dict] = []
     table_views, table_pairs = defaultdict(list), defaultdict(list)
-    pair_id, size, counts = 0, 0, {"views": 0, "pairs": 0}
+    pair_id, size, counts = first_pair_id, 0, {"views": 0, "pairs": 0}
 
     def flush():
         nonlocal table_views, table_pairs, size
@@ -197,19 +241,18 @@ def pack_real(name: str, views: Sequence[RealView], pairs: dict[str, np.ndarray]
         chosen = pairs[unit]
         if not len(chosen):
             continue
-        row_of = {}
+        row_of, view_number = {}, {}
         for number, i in enumerate(np.unique(chosen)):
-            row_of[int(i)] = len(table_views["object_id"])
-            encoded = encode_photo(views[i], background)
+            row_of[int(i)], view_number[int(i)] = len(table_views["object_id"]), number
+            encoded = encode_photo(views[i], background, any_turn)
             size += len(encoded["rgba"])
             for key, value in {"object_id": unit, "category": views[i].group, "view": number, **encoded}.items():
                 table_views[key].append(value)
-        view_number = {i: n for n, i in enumerate(np.unique(chosen))}
         for q, r in chosen:
             dR = views[r].R @ views[q].R.T
             angle = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
             row = {"pair_id": pair_id, "object_id": unit, "category": views[q].group, "query": row_of[int(q)],
-                   "ref": row_of[int(r)], "query_view": view_number[q], "ref_view": view_number[r],
+                   "ref": row_of[int(r)], "query_view": view_number[int(q)], "ref_view": view_number[int(r)],
                    "dR": dR.reshape(-1).tolist(), "angle_deg": angle, "query_theta_deg": 0.0, "ref_theta_deg": 0.0,
                    "query_bg": 0, "ref_bg": 0, "query_bg_seed": 0, "ref_bg_seed": 0}
             for key, value in row.items():
@@ -220,11 +263,10 @@ def pack_real(name: str, views: Sequence[RealView], pairs: dict[str, np.ndarray]
         if size > SHARD_LIMIT_BYTES:
             flush()
     flush()
-    if not shards:
-        raise RealDataError(f"{name}: no pair to score (every object or sequence has fewer than two usable views)")
     manifest = {"schema_version": SHARD_SCHEMA_VERSION, "split": name, "split_digest": "",
                 "schemas": {kind: schema_fingerprint(schema) for kind, schema in SCHEMAS.items()},
-                "categories": sorted({v.group for v in views}), "objects": sorted(u for u in pairs if len(pairs[u])),
+                "categories": sorted({views[int(i)].group for c in pairs.values() for i in np.unique(c)}),
+                "objects": sorted(u for u in pairs if len(pairs[u])),
                 "counts": {**counts, "shards": len(shards)}, "shards": shards, "backgrounds": None}
     write_manifest(out_dir / "manifest.json", manifest)
     return manifest
@@ -239,18 +281,24 @@ def mean_over_groups(groups: dict[str, dict], thresholds: Sequence[float]) -> di
     return {"pairs": int(sum(g["pairs"] for g in scored)), **{k: float(np.mean([g[k] for g in scored])) for k in keys}}
 
 
-def score_split(name: str, split_dir: Path, models: dict, params: Params, device, per: str,
-                average_over_groups: bool) -> tuple[dict, list[dict]]:
-    """{method: summary with per-``per`` rows} and the prediction rows, on a packed split of photos.
+@dataclass
+class Predicted:
+    """Every method's predictions on one packed split of photos, with what identifies each pair."""
 
-    The model and baselines run through ``pipeline.evaluate`` exactly as on the test split.
-    """
+    pair_id: np.ndarray     # (P,)
+    unit: list[str]         # object or sequence of each pair
+    group: list[str]        # object or category of each pair
+    dR_gt: np.ndarray       # (P, 3, 3)
+    methods: dict           # method -> pipeline.evaluate.MethodResult
+
+
+def predict_split(split_dir: Path, models: dict, params: Params, device) -> Predicted:
+    """The model(s) and baselines on a packed split, through ``pipeline.evaluate`` exactly as on the test split."""
     from pipeline import evaluate as ev  # evaluate imports this module inside run(): no import cycle
     from pipeline.loader import PairDataset
 
     dataset = PairDataset(split_dir, params.model.image_size, augment=False, seed=params.pack.seed)
     dR_gt = ev.ground_truth(dataset)
-    gt_angle = ev.score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     methods = {method: ev.run_model(model, split_dir, params, device) for method, model in models.items()}
     if "identity" in params.evaluate.baselines:
         methods["identity"] = ev.MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
@@ -258,23 +306,38 @@ def score_split(name: str, split_dir: Path, models: dict, params: Params, device
         methods["canonical"] = ev.run_canonical(dataset)
     if "sift" in params.evaluate.baselines:
         methods["sift"] = ev.run_sift(dataset, params.evaluate.seed)
+    return Predicted(np.asarray(dataset.pairs["pair_id"]), list(dataset.pairs["object_id"]),
+                     list(dataset.pairs["category"]), dR_gt, methods)
+
+
+def summarise(name: str, parts: Sequence[Predicted], params: Params, per: str, average_over_groups: bool
+              ) -> tuple[dict, list[dict]]:
+    """{method: overall summary with per-``per`` rows} over all ``parts``, and the prediction rows."""
+    from pipeline.evaluate import score
+
     thresholds = params.evaluate.thresholds_deg
-    groups = dataset.pairs["category"]
+    dR_gt = np.concatenate([p.dR_gt for p in parts])
+    groups, units = sum((p.group for p in parts), []), sum((p.unit for p in parts), [])
+    pair_ids = np.concatenate([p.pair_id for p in parts])
+    gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     section, rows = {}, []
-    for method, result in methods.items():
-        errors = ev.score(dR_gt, result.dR)
+    for method in parts[0].methods:
+        results = [p.methods[method] for p in parts]
+        dR = np.concatenate([r.dR for r in results])
+        confidence = None if results[0].confidence is None else np.concatenate([r.confidence for r in results])
+        errors = score(dR_gt, dR)
         by_group = per_group(errors, groups, thresholds)
         overall = mean_over_groups(by_group, thresholds) if average_over_groups else summarise_errors(errors, thresholds)
-        section[method] = {**overall, f"per_{per}": by_group, "fallback_pairs": result.fallbacks}
+        section[method] = {**overall, f"per_{per}": by_group, "fallback_pairs": int(sum(r.fallbacks for r in results))}
         log.info("%s %-9s pairs %d  mAE %.1f  Acc@15 %.3f  Acc@30 %.3f  (%.1f s)", name, method, overall["pairs"],
                  overall.get("mae_deg") or float("nan"), overall.get("acc15") or 0.0, overall.get("acc30") or 0.0,
-                 result.seconds)
-        for i in range(len(dataset)):
-            rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
-                         "object_id": dataset.pairs["object_id"][i], "category": groups[i],
-                         "dR_gt": dR_gt[i].reshape(-1).tolist(), "dR_pred": np.asarray(result.dR[i]).reshape(-1).tolist(),
-                         "gt_angle_deg": float(gt_angle[i]), "error_deg": float(errors[i]),
-                         "confidence": None if result.confidence is None else float(result.confidence[i])})
+                 sum(r.seconds for r in results))
+        for i in range(len(dR_gt)):
+            rows.append({"split": name, "method": method, "pair_id": int(pair_ids[i]), "object_id": units[i],
+                         "category": groups[i], "dR_gt": dR_gt[i].reshape(-1).tolist(),
+                         "dR_pred": np.asarray(dR[i]).reshape(-1).tolist(), "gt_angle_deg": float(gt_angle[i]),
+                         "error_deg": float(errors[i]),
+                         "confidence": None if confidence is None else float(confidence[i])})
     return section, rows
 
 
@@ -318,12 +381,24 @@ def _indices_by_unit(views: Sequence[RealView]) -> dict[str, np.ndarray]:
 
 def _section(name: str, views, pairs, background: str, models, params, device, per: str, average: bool,
              protocol: dict) -> tuple[dict, list[dict]]:
-    with tempfile.TemporaryDirectory(prefix=f"sacpose-{name}-") as tmp:
-        manifest = pack_real(name, views, pairs, Path(tmp), background)
-        section, rows = score_split(name, Path(tmp), models, params, device, per, average)
-    counts = manifest["counts"]
-    section = {"protocol": {**protocol, "views_scored": counts["views"], "pairs": counts["pairs"]}, **section}
-    return section, rows
+    """Pack and score one group (object or category) at a time: the temporary shards of the photos
+    in use never exceed one group's."""
+    parts, counts = [], {"views_scored": 0, "pairs": 0}
+    for group in sorted({v.group for v in views}):
+        chosen = {u: c for u, c in pairs.items() if len(c) and views[int(c[0, 0])].group == group}
+        if not chosen:
+            log.warning("%s: %s has no pair (fewer than two usable views within the protocol's limits)", name, group)
+            protocol.setdefault("groups_without_pairs", []).append(group)
+            continue
+        with tempfile.TemporaryDirectory(prefix=f"sacpose-{name}-") as tmp:
+            manifest = pack_real(name, views, chosen, Path(tmp), background, first_pair_id=counts["pairs"])
+            parts.append(predict_split(Path(tmp), models, params, device))
+        counts["views_scored"] += manifest["counts"]["views"]
+        counts["pairs"] += manifest["counts"]["pairs"]
+    if not parts:
+        raise RealDataError(f"{name}: no pair to score (every object or sequence has fewer than two usable views)")
+    section, rows = summarise(name, parts, params, per, average)
+    return {"protocol": {**protocol, **counts}, **section}, rows
 
 
 def linemod_section(cfg: LinemodConfig, models: dict, params: Params, device) -> tuple[dict, list[dict]]:

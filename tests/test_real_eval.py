@@ -224,31 +224,53 @@ def test_black_background_zeroes_the_photo_outside_the_mask(rendered, tmp_path):
     assert np.array_equal(kept[~outside], black[~outside])
 
 
-@pytest.mark.parametrize("turn", [0.0, 37.0, 90.0, 145.0, -120.0])
-def test_the_stored_crop_holds_every_pixel_the_turned_model_crop_reads(tmp_path, turn):
-    """With background: keep, the model input from the packed crop equals the one from the whole photo."""
-    from pipeline.real_eval import encode_photo
-    from pipeline.shards import decode_view
-    from sacpose.preprocess import prepare_view
-    h, w = 200, 260
-    rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)  # a busy wall behind the object
+def busy_photo(tmp_path, h=200, w=260, centre=(150, 90), axes=(30, 6)):
+    """A random-noise photo (a busy wall) with a long thin object mask, and its RealView."""
+    rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
     mask = np.zeros((h, w), np.uint8)
-    cv2.ellipse(mask, (150, 90), (30, 6), 20.0, 0, 360, 255, -1)  # long and thin: the crop is mostly padding
+    cv2.ellipse(mask, centre, axes, 20.0, 0, 360, 255, -1)  # long and thin: the crop is mostly padding
     cv2.imwrite(str(tmp_path / "rgb.png"), rgb[..., ::-1])
     cv2.imwrite(str(tmp_path / "mask.png"), mask)
-    K = np.array([[100.0, 0, 131.0], [0, 100.0, 97.0], [0, 0, 1]])
-    stored = encode_photo(RealView("u", "g", tmp_path / "rgb.png", tmp_path / "mask.png", K, np.eye(3), np.zeros(3)),
-                          "keep")
+    K = np.array([[100.0, 0, w / 2 + 1], [0, 100.0, h / 2 - 3], [0, 0, 1]])
+    return rgb, mask, RealView("u", "g", tmp_path / "rgb.png", tmp_path / "mask.png", K, np.eye(3), np.zeros(3))
+
+
+@pytest.mark.parametrize("turn, any_turn", [(0.0, False), (None, False), (0.0, True), (37.0, True), (90.0, True),
+                                            (145.0, True), (-120.0, True), (None, True)])
+def test_the_stored_crop_holds_every_pixel_the_model_crop_reads(tmp_path, turn, any_turn):
+    """With background: keep, the model input from the packed crop equals the one from the whole photo:
+    unturned and at the canonical turn (None) for evaluation, at any turn for training."""
+    from pipeline.real_eval import encode_photo
+    from pipeline.shards import decode_view
+    from sacpose.preprocess import canonical_turn_deg, prepare_view
+    rgb, mask, view = busy_photo(tmp_path)
+    h, w = mask.shape
+    stored = encode_photo(view, "keep", any_turn=any_turn)
     crop = decode_view(stored["rgba"])
-    assert crop.shape[0] * crop.shape[1] < h * w  # a crop, not the photo
+    assert crop.shape[0] * crop.shape[1] < h * w / 2  # a crop, not the photo
     full = np.zeros((w, w, 4), np.uint8)  # the photo on its square canvas
     full[:h, :, :3], full[:h, :, 3] = rgb, mask
-    principal = (131.0, 97.0)
+    turn = canonical_turn_deg(full) if turn is None else turn
+    principal = tuple(view.K[:2, 2])
     expected, _, _ = prepare_view(full, 32, None, turn, principal_point=principal, uint8=True)
     outline = np.asarray(stored["outline"], dtype=np.float64).reshape(-1, 2)
     got, _, _ = prepare_view(crop, 32, stored["image_size"], turn, None, (stored["x0"], stored["y0"]), principal,
                              outline, uint8=True)
     assert np.array_equal(got.numpy(), expected.numpy())
+
+
+def test_a_large_object_is_stored_downscaled_with_its_intrinsics(tmp_path):
+    from pipeline.real_eval import MAX_BOX_PX, encode_photo
+    _, mask, view = busy_photo(tmp_path, h=900, w=1200, centre=(600, 450), axes=(400, 120))
+    rows, cols = np.nonzero(mask)
+    side = max(np.ptp(rows), np.ptp(cols)) + 1
+    stored = encode_photo(view, "black")
+    K = np.asarray(stored["K"]).reshape(3, 3)
+    scale = K[0, 0] / view.K[0, 0]
+    assert scale == pytest.approx(MAX_BOX_PX / side, rel=2e-3)
+    assert stored["image_size"] == round(1200 * scale)
+    assert K[0, 2] == pytest.approx(view.K[0, 2] * scale, rel=1e-6)  # the principal point moves with the pixels
+    assert stored["mask_area"] == pytest.approx(mask.astype(bool).sum() * scale ** 2, rel=0.02)
 
 
 def test_the_report_page_shows_both_sections(scored, tmp_path, monkeypatch):
