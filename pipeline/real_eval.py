@@ -9,14 +9,17 @@ and the metrics are exactly those of the ``test`` split (``pipeline.evaluate``,
 ``sacpose.preprocess``): nothing here crops, resizes or predicts by itself. What differs
 from the renders is only what the shard holds:
 
-- the stored crop is the photo around the object (``background: keep``; the model crop
-  then shows the photo's own background) or the object alone (``black``, as ``sacpose.predict``
-  does with a mask file); alpha = the dataset's mask;
+- the stored image is the part of the photo the model crop reads (unturned and at the
+  canonical turn; at any turn for fine-tuning), the photo's own background around the object
+  (``background: keep``) or black (``black``, as ``sacpose.predict`` does with a mask file);
+  alpha = the dataset's mask; an object boxed over MAX_BOX_PX is stored downscaled, K with it;
 - the crop box: the square box around the dataset's ground-truth mask (LINEMOD's ``mask_visib``,
   whose box is BOP's ``bbox_visib``; CO3D's mask), after the model's canonical turn, exactly as in
   training and in ``sacpose.predict`` (boxing the turned ``bbox_obj`` corners instead would
   give a looser crop than any the model saw); SIFT boxes the mask too;
 - K is each photo's own; a non-square photo sits on a square canvas at (0, 0), so K is unchanged;
+- pairs are packed and scored one object (LINEMOD) or category (CO3D) at a time, so the
+  temporary shards hold one group's photos;
 - no fixed perturbation (no in-plane turn, no pasted background): a photo is scored as taken.
 
 Protocols (protocol.md): LINEMOD pairs two images of one object whose relative angle is

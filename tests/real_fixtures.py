@@ -2,7 +2,6 @@
 8 views), exported as a BOP dataset and as CO3D v2. Imported by the real-image test modules."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
