@@ -42,6 +42,13 @@ def test_sections_are_frozen_dataclasses(repo_root):
     ({"meshes": {"seeed": 1}}, "meshes: unknown key(s) seeed; known keys are"),
     ({"render": {"radius_range": [1.5]}}, "render.radius_range: [1.5] must have 2 items"),
     ({"meshes": {"categories": "mug"}}, "meshes.categories: 'mug' is not a list"),
+    ({"evaluate": {"linemod": {"root": 3}}}, "evaluate.linemod.root: 3 is not str or null"),
+    ({"evaluate": {"linemod": {"objects": []}}}, "evaluate.linemod: objects: empty"),
+    ({"evaluate": {"linemod": {"pairs_per_object": 0}}}, "evaluate.linemod.pairs_per_object: 0 is below the minimum 1"),
+    ({"evaluate": {"linemod": {"max_pair_angle_deg": 200}}}, "evaluate.linemod.max_pair_angle_deg: 200.0 is above"),
+    ({"evaluate": {"co3d": {"background": "white"}}}, "evaluate.co3d.background: 'white' is not one of keep, black"),
+    ({"evaluate": {"co3d": {"categories": []}}}, "evaluate.co3d: categories: empty"),
+    ({"evaluate": {"co3d": {"rooot": "/x"}}}, "evaluate.co3d: unknown key(s) rooot"),
 ])
 def test_bad_values_are_named_with_what_is_allowed(data, message):
     with pytest.raises(ParamsError) as err:
