@@ -6,7 +6,9 @@ For ``test`` (unseen categories) and ``val`` (seen categories): mAE, median, Acc
 Acc@30, overall, per category and per ground-truth angle bin, for the model and every
 baseline in ``evaluate.baselines``, in ``metrics/eval.json``; per-pair predictions in
 ``metrics/predictions.parquet``; accuracy-vs-threshold and error-vs-angle plots under
-``metrics/plots/`` (JSON for ``dvc plots``, PNG for the README).
+``metrics/plots/`` (JSON for ``dvc plots``, PNG for the README). With ``evaluate.linemod.root``
+or ``evaluate.co3d.root`` set, also the ``linemod`` / ``co3d`` sections of real photographs
+(``pipeline.real_eval``).
 """
 from __future__ import annotations
 
