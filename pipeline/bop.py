@@ -180,12 +180,16 @@ def read_scene(scene_dir: Path, obj_ids: set[int] | None, skipped: Counter, seen
                 continue
             R = check_rotation(_matrix(gt.get("cam_R_m2c"), scene_dir / "scene_gt.json", "cam_R_m2c"),
                                scene_dir / "scene_gt.json", image_id)
-            out.append(BopInstance(
-                scene=scene_dir.name, image_id=image_id, instance=k, obj_id=int(gt["obj_id"]), K=K, R=R,
-                t_mm=np.asarray(gt.get("cam_t_m2c", [0, 0, 0]), dtype=np.float64).reshape(3),
-                bbox_obj=tuple(int(v) for v in info[k]["bbox_obj"]),
-                bbox_visib=tuple(int(v) for v in info[k]["bbox_visib"]),
-                visib_fract=float(info[k].get("visib_fract", 1.0)), rgb_path=rgb, mask_path=mask))
+            try:
+                out.append(BopInstance(
+                    scene=scene_dir.name, image_id=image_id, instance=k, obj_id=int(gt["obj_id"]), K=K, R=R,
+                    t_mm=np.asarray(gt["cam_t_m2c"], dtype=np.float64).reshape(3),
+                    bbox_obj=tuple(int(v) for v in info[k]["bbox_obj"]),
+                    bbox_visib=tuple(int(v) for v in info[k]["bbox_visib"]),
+                    visib_fract=float(info[k].get("visib_fract", 1.0)), rgb_path=rgb, mask_path=mask))
+            except (KeyError, TypeError, ValueError) as err:
+                raise BopError(f"{scene_dir}: image {image_id} instance {k}: malformed scene_gt.json or "
+                               f"scene_gt_info.json entry ({type(err).__name__}: {err})") from None
     return out
 
 

@@ -120,3 +120,12 @@ def test_a_matrix_that_is_no_rotation_is_an_error(broken):
 def test_missing_split_folder_is_an_error(bop):
     with pytest.raises(BopError, match=r"lm/train: no such folder"):
         read_bop(bop["root"], "train")
+
+
+def test_a_malformed_entry_is_an_error_naming_scene_and_image(broken):
+    path = broken / "test" / "000003" / "scene_gt_info.json"
+    infos = json.loads(path.read_text())
+    del infos["2"][0]["bbox_obj"]
+    path.write_text(json.dumps(infos))
+    with pytest.raises(BopError, match=r"000003: image 2 instance 0: malformed .*KeyError: 'bbox_obj'"):
+        read_bop(broken, "test")
