@@ -92,6 +92,12 @@ stages:
       - data/shards/val
       - pipeline/evaluate.py
       - pipeline/loader.py
+      # real photographs (evaluate.linemod / evaluate.co3d): their readers and protocols. The
+      # datasets themselves are params (their roots), not deps: DVC does not hash a user's download.
+      - pipeline/real_eval.py
+      - pipeline/bop.py
+      - pipeline/co3d.py
+      - pipeline/shards.py
       - sacpose
     params:
       - evaluate
@@ -117,6 +123,7 @@ stages:
       - dvclive/plots/metrics
       - pipeline/report.py
       - pipeline/loader.py
+      - pipeline/real_eval.py  # the paper's LINEMOD / CO3D rows shown beside the real-image sections
     params:
       - evaluate.seed
       - train.log_every_steps
