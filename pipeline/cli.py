@@ -17,8 +17,12 @@ def stage_parser(description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def start_stage(parser: argparse.ArgumentParser, argv=None) -> tuple[argparse.Namespace, Params]:
+def start_stage(parser: argparse.ArgumentParser, argv=None,
+                sections: tuple[str, ...] = ()) -> tuple[argparse.Namespace, Params]:
     """Parse arguments, configure logging and load the validated params.
+
+    ``sections`` are the params sections the stage reads (dvc.yaml lists them as its params);
+    each must be present in the file.
 
     A params error ends the stage with its one-line message on stderr and exit code 2 (as
     argparse does for a bad argument), not a traceback.
@@ -26,7 +30,7 @@ def start_stage(parser: argparse.ArgumentParser, argv=None) -> tuple[argparse.Na
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        return args, load_params(args.params)
+        return args, load_params(args.params, sections)
     except ParamsError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

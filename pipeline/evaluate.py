@@ -36,6 +36,7 @@ from sacpose.preprocess import fold_inplane, prepare_view, unfold_turns
 from sacpose.training import resolve_device, rotation_errors
 
 log = logging.getLogger("pipeline.evaluate")
+SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
 SHARDS = Path("data/shards")
 MODEL_PATH = Path("models/sacpose.pt")
 METRICS = Path("metrics")
@@ -120,7 +121,8 @@ def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
 
 
 def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device: torch.device):
-    dataset = PairDataset(SHARDS / name, params.model.image_size, augment=False, seed=params.pack.seed)
+    # Only the pairs, poses and stored views are read here; each model's loader has its own input size.
+    dataset = PairDataset(SHARDS / name, SIFT_SIZE, augment=False, seed=params.pack.seed)
     dR_gt = ground_truth(dataset)
     gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     methods: dict[str, MethodResult] = {}
@@ -216,7 +218,7 @@ def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
     with timed(log, "evaluate"):
         run(params)
     return 0

@@ -17,6 +17,7 @@ from pipeline.cli import stage_parser, start_stage
 from pipeline.params import GateConfig
 
 log = logging.getLogger("pipeline.gate")
+SECTIONS = ("gate",)  # the params sections this stage reads (dvc.yaml: its params)
 
 
 class GateError(ValueError):
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
     parser.add_argument("--metrics", type=Path, default=Path("metrics/eval.json"))
     parser.add_argument("--baseline", type=Path, default=None, help="override gate.baseline")
-    args, params = start_stage(parser, argv)
+    args, params = start_stage(parser, argv, SECTIONS)
     config = params.gate
     try:
         current = read_summary(args.metrics, config.split, config.method)

@@ -14,11 +14,12 @@ from pipeline.cli import stage_parser, start_stage, timed
 from pipeline.meshsets import MeshSetError, build_index, write_index
 
 log = logging.getLogger("pipeline.meshes")
+SECTIONS = ("meshes",)  # the params sections this stage reads (dvc.yaml: its params)
 OUT_DIR = Path("data/meshes")
 
 
 def main(argv=None) -> int:
-    args, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    args, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
     try:
         with timed(log, "meshes"):
             table = build_index(params.meshes, OUT_DIR)

@@ -33,6 +33,7 @@ from pipeline.shards import (BACKGROUNDS_SCHEMA, PAIRS_SCHEMA, PNG_COMPRESSION, 
 from pipeline.splits import SPLIT_NAMES, LeakageError, SplitError, read_split
 
 log = logging.getLogger("pipeline.pack")
+SECTIONS = ("pack",)  # the params sections this stage reads (dvc.yaml: its params)
 
 VIEW_COLUMNS = ("object_id", "category", "view", "image_size", "rgb_png", "mask_png", "R", "K", "cam_pos", "depth_png")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
@@ -309,7 +310,7 @@ def main(argv=None) -> int:
     parser.add_argument("--views", type=Path, default=Path("data/views"), help="render output folder")
     parser.add_argument("--split", type=Path, default=Path("data/split.json"), help="split document")
     parser.add_argument("--out", type=Path, default=Path("data/shards"), help="folder for {train,val,test}/")
-    args, params = start_stage(parser, argv)
+    args, params = start_stage(parser, argv, SECTIONS)
     try:
         with timed(log, "pack"):
             pack(args.views, args.split, params.pack, args.out)

@@ -19,7 +19,7 @@ from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
 from sacpose.config import TrainConfig
 
-__all__ = ["Params", "ParamsError", "load_params", "section_digest"]
+__all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_overrides", "section_digest"]
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class SplitConfig:
     test_categories: tuple[str, ...] = ()
     test_category_count: int = field(default=3, metadata={"min": 1})
     # Categories that only ever train (never drawn or named as unseen), e.g. the procedural "assembly".
-    train_only_categories: tuple[str, ...] = ()
+    train_only_categories: tuple[str, ...] = ("assembly",)
     val_fraction: float = field(default=0.1, metadata={"min": 0.0, "max": 0.9})
 
 
@@ -65,7 +65,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=24, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=48, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})
@@ -123,9 +123,7 @@ def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:
         raise ParamsError(f"{source}: {err}") from None
 
 
-def load_params(path: str | Path = "params.yaml") -> Params:
-    """Read and validate a params file. A missing or malformed file is a clear error."""
-    path = Path(path)
+def _read_mapping(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise ParamsError(f"{path}: params file not found (run from the repository root or pass --params)")
     try:
@@ -134,7 +132,59 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         raise ParamsError(f"{path}: not valid YAML: {err}") from None
     if data is not None and not isinstance(data, dict):
         raise ParamsError(f"{path}: top level must be a mapping of sections, got {type(data).__name__}")
-    return parse_params(data, str(path))
+    return data or {}
+
+
+def apply_profile(base: dict[str, Any], profile: dict[str, Any], source: str = "profile",
+                  prefix: str = "") -> dict[str, Any]:
+    """``base`` with the keys a profile changes replaced (nested mappings merge, lists replace).
+
+    A profile only changes settings: a key that ``base`` does not have is an error, so a typo
+    in a profile cannot add a setting that no stage reads.
+    """
+    merged = dict(base)
+    for key, value in profile.items():
+        dotted = f"{prefix}{key}"
+        if key not in base:
+            raise ParamsError(f"{source}: {dotted}: not a key of the base params file")
+        if isinstance(value, dict) and isinstance(base[key], dict):
+            merged[key] = apply_profile(base[key], value, source, f"{dotted}.")
+        else:
+            merged[key] = value
+    return merged
+
+
+def profile_overrides(base: dict[str, Any], profile: dict[str, Any], prefix: str = "") -> list[str]:
+    """The profile as ``dvc exp run -S key=value`` overrides (values in YAML flow style)."""
+    out = []
+    for key, value in profile.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            out += profile_overrides(base[key], value, f"{prefix}{key}.")
+        else:
+            text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
+            out.append(f"{prefix}{key}={text.removesuffix('...').strip()}")
+    return out
+
+
+def load_params(path: str | Path = "params.yaml", sections: tuple[str, ...] = (),
+                profile: str | Path | None = None) -> Params:
+    """Read and validate a params file. A missing or malformed file is a clear error.
+
+    ``sections`` are the sections the caller reads: each must be in the file (a stage never
+    runs on code defaults because its section was deleted). ``profile`` is an overlay
+    (``profiles/*.yaml``) applied on top of the file first.
+    """
+    path = Path(path)
+    data = _read_mapping(path)
+    source = str(path)
+    if profile is not None:
+        data = apply_profile(data, _read_mapping(Path(profile)), str(profile))
+        source = f"{path} + {profile}"
+    params = parse_params(data, source)
+    for name in sections:
+        if not isinstance(data.get(name), dict):
+            raise ParamsError(f"{source}: section {name}: missing (this stage reads it; see params.yaml)")
+    return params
 
 
 def section_digest(section: Any) -> str:

@@ -29,6 +29,7 @@ from pipeline.views import (RenderError, contact_sheet_from_views, parse_part, p
 from pipeline.views_release import ViewsReleaseError, check_index_backend
 
 log = logging.getLogger("pipeline.render")
+SECTIONS = ("render",)  # the params sections this stage reads (dvc.yaml: its params)
 
 
 def main(argv=None) -> int:
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
                         help="render into this folder (kept between runs) and publish --out from it")
     parser.add_argument("--workers", type=int, default=None, help="override render.workers (0 = cores)")
     parser.add_argument("--contact-sheet", type=Path, default=None, help="also write a contact sheet PNG here")
-    args, params = start_stage(parser, argv)
+    args, params = start_stage(parser, argv, SECTIONS)
     try:
         part = parse_part(args.part)
     except ValueError as err:

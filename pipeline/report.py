@@ -29,6 +29,7 @@ from pipeline.params import Params
 from sacpose.preprocess import fold_inplane
 
 log = logging.getLogger("pipeline.report")
+SECTIONS = ("evaluate", "train")  # the params sections this stage reads (dvc.yaml: its params)
 SHARDS = Path("data/shards")
 METRICS = Path("metrics")
 REPORTS = Path("reports")
@@ -178,7 +179,7 @@ def run(params: Params) -> Path:
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
     run(params)
     return 0
 

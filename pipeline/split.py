@@ -15,13 +15,14 @@ from pipeline.meshsets import read_index
 from pipeline.splits import SplitError, make_split, write_split
 
 log = logging.getLogger("pipeline.split")
+SECTIONS = ("split",)  # the params sections this stage reads (dvc.yaml: its params)
 
 
 def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
     parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index to split")
     parser.add_argument("--out", type=Path, default=Path("data/split.json"), help="split document to write")
-    args, params = start_stage(parser, argv)
+    args, params = start_stage(parser, argv, SECTIONS)
     if not args.index.is_file():
         log.error("%s: mesh index not found (run `python -m pipeline.meshes` first)", args.index)
         return 2

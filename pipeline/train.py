@@ -29,6 +29,7 @@ from sacpose.model import SACPose
 from sacpose.training import distributed_context, load_checkpoint, seed_everything, train
 
 log = logging.getLogger("pipeline.train")
+SECTIONS = ("model", "loss", "train")  # the params sections this stage reads (dvc.yaml: its params)
 SHARDS = Path("data/shards")
 MODEL_PATH = Path("models/sacpose.pt")
 PROVENANCE_PATH = Path("models/sacpose.provenance.json")  # not a DVC output: provenance only
@@ -117,7 +118,7 @@ def run(params: Params) -> SACPose:
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
+    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
     with timed(log, "train"):
         run(params)
     return 0

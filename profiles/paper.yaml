@@ -1,141 +1,54 @@
 # The `paper` profile: the paper's model and schedule, for a GPU machine.
-# Use: cp profiles/paper.yaml params.yaml && dvc repro   (or --params profiles/paper.yaml per stage)
-# Every setting and seed of the pipeline, one section per stage.
-# Loaded and validated by pipeline/params.py; an unknown key or a bad value is an error.
-# Each stage declares in dvc.yaml the keys it reads, so a change reruns only what it affects.
+# A profile lists only the keys it changes from params.yaml (the one place of every default).
+# Use it through params.yaml, so DVC tracks every value a stage reads:
+#   dvc exp run $(python -m pipeline.profile profiles/paper.yaml)     # an experiment: -S key=value each
+#   python -m pipeline.profile profiles/paper.yaml --write params.yaml && dvc repro
+# A key params.yaml does not have is an error (pipeline.params.apply_profile).
 
-meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/<object>, or a CSV manifest
-  source: procedural
-  seed: 0
+meshes:
   objects_per_category: 200  # a larger set for a GPU run
-  assemblies: 0  # the paper trains on real categories only
-  categories: []
-  max_file_mb: 256.0
-  max_faces: 2000000
 
 render:
   backend: blender
   image_size: 512  # the protocol renders RGBA 512x512
-  views_per_object: 12
-  radius_range: [1.5, 2.2]
-  hfov_deg: 49.1
-  elevation_range_deg: null
-  roll_range_deg: null
-  light_intensity_range: [2.0, 4.0]
-  light_elevation_range_deg: [10.0, 90.0]
-  ambient_range: [0.3, 0.6]
   antialias: true
-  save_depth: false  # store 16-bit depth PNGs (millimetres)
-  workers: 0  # render processes; 0 = cores
-  executor: pool  # pool: processes on this machine; ray: one Ray task per object (README: Rendering on a Ray cluster)
-  ray_address: null  # ray: null starts a local Ray; auto or HOST:PORT joins a cluster
-  ray_cpus_per_task: 1.0  # Ray CPUs per object task
-  ray_gpus_per_task: 0.0  # Ray GPUs per object task (Cycles on GPUs)
-  ray_max_retries: 3  # retries of a task whose worker died
-  seed: 0
-  max_faces: 1000000  # objects above are rejected
-  png_compression: 1  # cv2 PNG level
+  save_depth: false  # no depth-supervised loss below
   blender:
     engine: cycles
     samples: 128  # Cycles samples per pixel (the protocol's 128 spp)
-    denoise: false  # Cycles OpenImageDenoise
-    max_bounces: 4  # Cycles light bounces
-    threads: 0
-    device: auto  # Cycles: auto (a GPU Blender sees, else CPU), cpu, cuda, optix, hip
-
-split:
-  seed: 0
-  test_categories: []
-  test_category_count: 3
-  train_only_categories: [assembly]
-  val_fraction: 0.1
 
 pack:
-  seed: 0
-  max_pair_angle_deg: 90.0
-  min_mask_px: 25
   train_pairs_per_object: 24
-  eval_pairs_per_object: 12
-  shard_mb: 64.0
-  image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
-  background_dir: null
 
 model:
   image_size: 224  # CroCo v2 ViT-B/16 shapes (the paper)
-  patch_size: 16  # ViT patch size (power of two: the decoder upsamples by it)
   canonical_inplane: false  # the paper feeds the images as they are
   patch_embed: linear  # one linear patch projection, as CroCo (its weights need it)
   embed_dim: 768
   depth: 12
   num_heads: 12
-  mlp_ratio: 4.0  # hidden width of every MLP / embed_dim
-  rope_base: 100.0  # RoPE frequency base (CroCo v2 uses RoPE100)
-  backbone_weights: null  # set to a local CroCo v2 ViT-B/16 checkpoint to fine-tune as the paper does
   interaction_depth: 3  # feature interaction blocks L
   interaction_heads: 8
-  keypoints: learned  # learned queries (paper) | every patch (ablation 'dense') | random points (ablation)
-  n_kpt: 48  # number of keypoints N_kpt (ignored for keypoints=dense)
-  keypoint_depth: 4  # keypoint blocks (cross-attn to patches, self-attn, FFN)
-  keypoint_heads: 4  # keypoint attention heads
-  keypoint_tau: 0.1  # temperature of the cosine-similarity heatmap softmax
-  splat_sigma: 0.15  # Gaussian splat sigma in [0, 1] image units
+  keypoints: learned  # learned queries (paper)
   decoder_dim: 256
-  correspondence_depth: 4  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)
+  correspondence_depth: 4
   correspondence_heads: 8
-  self_attention: true  # self-attention among query keypoints (ablation 'w/o Self')
-  cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
-  regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
-  confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
   svd_gradient_floor: 1.0e-06  # the paper's plain SVD gradient
   points: ray  # the paper's x^Q = normalise([x, y, pseudo-depth])
-  match_tau: 0.05  # unused with points=ray
   keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)
-  pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
 loss:
-  pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
-  rec_weight: 1.0  # weight of L_rec (reconstruction, per image)
-  rot_weight: 2.0  # weight of L_rot (L1 on 6D)
-  mask_weight: 10.0  # weight of L_mask (BCE); 0 = ablation without mask loss
-  alpha: 0.3  # confidence regulariser alpha in c e - alpha log c
-  rec_pixel_weight: 5.0  # lambda_1: masked pixel MSE inside L_rec
-  rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
-  vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
   geometry_weight: 0.0  # not in the paper
   match_weight: 0.0  # not in the paper
-  match_radius: 0.15
 
 train:
-  seed: 0
   epochs: 400  # paper: Adam 2e-4, x0.1 every 200 epochs, batch 80
   batch_size: 80
   optimizer: adam
   lr: 0.0002
   weight_decay: 0.0
   schedule: step
-  warmup_steps: 100
-  step_epochs: 200
-  step_gamma: 0.1
-  grad_clip: 1.0  # max gradient norm; 0 = off
   workers: 8
-  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR
-  augment_background_p: 0.5  # per image: random background behind the mask
   device: cuda
   amp: true
   deterministic: false
-  log_every_steps: 10
-  max_steps: 0  # stop after this many steps; 0 = all epochs
-
-evaluate:
-  seed: 0  # RANSAC seed of the SIFT baseline
-  thresholds_deg: [15.0, 30.0]
-  angle_bin_deg: 15.0
-  baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
-  compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
-
-gate:  # regression gate of scheduled retraining: python -m pipeline.gate
-  baseline: reference/baseline_eval.json  # committed reference metrics
-  split: test
-  method: sacpose
-  max_mae_increase_deg: 3.0
-  max_acc30_drop: 0.05

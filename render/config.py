@@ -64,7 +64,7 @@ class RenderConfig:
     # Off, each pixel is its centre's sample, so RGB edges match the mask exactly, and
     # software GL (llvmpipe) renders about 2.5x faster (bench/render.py).
     antialias: bool = field(default=False, metadata={"help": "multisampled edges (slower on CPU GL)"})
-    save_depth: bool = field(default=False, metadata={"help": "store 16-bit depth PNGs (millimetres)"})
+    save_depth: bool = field(default=True, metadata={"help": "store 16-bit depth PNGs (millimetres)"})
     workers: int = field(default=0, metadata={"min": 0, "max": 256, "help": "render processes; 0 = cores"})
     # Who runs the per-object work: `pool`, this machine's processes (`workers` of them), or
     # `ray`, one Ray task per object on a Ray cluster. Neither changes a pixel.

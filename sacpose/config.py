@@ -4,10 +4,13 @@ Two frozen dataclasses, `ModelConfig` and `LossConfig`; every field has a defaul
 numeric bounds in `metadata` (checked by the pipeline's generic params validator). Cross-field
 invariants are checked here in `__post_init__`.
 
-Presets are data over one builder (timm style): `PRESETS[name]` holds the fields a preset
-changes and `model_preset(name, **overrides)` builds the config. `default` is small enough to
-train on 2 CPU cores; `croco_vitb` has the shapes of CroCo v2 ViT-B/16 (768 dim, 12 layers,
-12 heads, 224 px), the backbone the paper fine-tunes.
+The defaults are the values of ``params.yaml`` (the pipeline's one place of every setting;
+``tests/test_params.py`` fails when the two differ), so a library user's ``SACPose()`` is the
+model ``make repro`` trains. Presets are data over one builder (timm style): `PRESETS[name]`
+holds the fields a preset changes and `model_preset(name, **overrides)` builds the config.
+`default` (small enough to train on 2 CPU cores) changes nothing; `croco_vitb` has the shapes of
+CroCo v2 ViT-B/16 (768 dim, 12 layers, 12 heads, 224 px, linear patches), the backbone the
+paper fine-tunes.
 """
 
 from __future__ import annotations
@@ -32,22 +35,22 @@ class ModelConfig:
     image_size: int = _f(64, 32, 1024, "square input size in pixels (multiple of patch_size)")
     patch_size: int = _f(16, 4, 32, "ViT patch size (power of two: the decoder upsamples by it)")
     canonical_inplane: bool = _f(
-        False, help="turn each input to its canonical in-plane pose (intensity centroid below the mask's) first; "
+        True, help="turn each input to its canonical in-plane pose (intensity centroid below the mask's) first; "
                     "folded into dR, unfolded from the prediction")
     patch_embed: Literal["linear", "conv"] = _f(
-        "linear", help="patch embedding: one linear p x p projection (ViT, CroCo) | a stride-2 conv stem")
+        "conv", help="patch embedding: one linear p x p projection (ViT, CroCo) | a stride-2 conv stem")
     embed_dim: int = _f(128, 16, 2048, "token width C, shared by all modules")
-    depth: int = _f(4, 1, 48, "backbone transformer blocks")
+    depth: int = _f(2, 1, 48, "backbone transformer blocks")
     num_heads: int = _f(4, 1, 32, "backbone attention heads")
     mlp_ratio: float = _f(4.0, 1.0, 8.0, "hidden width of every MLP / embed_dim")
     rope_base: float = _f(100.0, 1.0, 1e5, "RoPE frequency base (CroCo v2 uses RoPE100)")
     backbone_weights: Optional[str] = _f(None, help="local CroCo checkpoint for the backbone; None = random init")
     # --- feature interaction (self-attn, cross-attn, MLP; shared by both images) -----------
-    interaction_depth: int = _f(3, 0, 12, "feature interaction blocks L")
+    interaction_depth: int = _f(2, 0, 12, "feature interaction blocks L")
     interaction_heads: int = _f(4, 1, 32, "feature interaction attention heads")
     # --- structure-aware keypoint extraction ----------------------------------------------
     keypoints: Literal["learned", "dense", "random"] = _f(
-        "learned", help="learned queries (paper) | every patch (ablation 'dense') | random points (ablation)")
+        "dense", help="learned queries (paper) | every patch (ablation 'dense') | random points (ablation)")
     n_kpt: int = _f(48, 1, 1024, "number of keypoints N_kpt (ignored for keypoints=dense)")
     keypoint_depth: int = _f(4, 1, 12, "keypoint blocks (cross-attn to patches, self-attn, FFN)")
     keypoint_heads: int = _f(4, 1, 32, "keypoint attention heads")
@@ -56,7 +59,7 @@ class ModelConfig:
     splat_sigma: float = _f(0.15, 1e-3, 1.0, "Gaussian splat sigma in [0, 1] image units")
     decoder_dim: int = _f(64, 8, 1024, "channels of the first upsampling stage (halved per stage, min 16)")
     # --- structure-aware correspondence estimation ----------------------------------------
-    correspondence_depth: int = _f(4, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
+    correspondence_depth: int = _f(2, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
     correspondence_heads: int = _f(4, 1, 32, "correspondence attention heads")
     self_attention: bool = _f(True, help="self-attention among query keypoints (ablation 'w/o Self')")
     cross_attention: bool = _f(True, help="cross-attention to reference keypoints (ablation 'w/o Cross')")
@@ -73,7 +76,7 @@ class ModelConfig:
     # mask loss's 8.8; at 0.05 it is 12.6 (docs/probes.md).
     svd_gradient_floor: float = _f(0.05, 1e-12, 1.0, "floor of the singular-value sums in the wSVD gradient")
     points: Literal["ray", "object", "match"] = _f(
-        "ray", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
+        "match", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
                     "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "
                     "match = x^R a soft match among the reference keypoints' own object-centred points")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
@@ -118,17 +121,20 @@ class LossConfig:
     vgg_weights: Optional[str] = _f(
         None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
     geometry_weight: float = _f(
-        0.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
-    match_weight: float = _f(0.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
+        10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
+    match_weight: float = _f(5.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
     match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
 
 
-# Named presets: the fields each one changes from ModelConfig's defaults.
+# Named presets: the fields each one changes from ModelConfig's defaults. The defaults are
+# params.yaml's `model:` section (tests/test_params.py holds the two equal), so `default` changes none.
 PRESETS: dict[str, dict[str, object]] = {
-    "default": dict(image_size=64, embed_dim=128, depth=4, num_heads=4, interaction_heads=4,
-                    keypoint_heads=4, correspondence_heads=4, decoder_dim=64),
-    "croco_vitb": dict(image_size=224, embed_dim=768, depth=12, num_heads=12, interaction_heads=8,
-                       keypoint_heads=4, correspondence_heads=8, decoder_dim=256),
+    "default": {},
+    # CroCo v2 ViT-B/16 shapes with the paper's structure (profiles/paper.yaml trains this model,
+    # without the keypoint encoder and with the plain SVD gradient: tests/test_params.py)
+    "croco_vitb": dict(image_size=224, patch_embed="linear", canonical_inplane=False, embed_dim=768, depth=12,
+                       num_heads=12, interaction_depth=3, interaction_heads=8, keypoints="learned",
+                       correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray"),
 }
 
 
@@ -144,14 +150,14 @@ class TrainConfig:
     """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
 
     seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=10, metadata={"min": 1, "max": 100_000})
+    epochs: int = field(default=12, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})
     weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
     # cosine: linear warm-up then cosine to 0; step: x step_gamma every step_epochs (the paper's schedule)
     schedule: Literal["cosine", "step", "constant"] = "cosine"
-    warmup_steps: int = field(default=50, metadata={"min": 0})
+    warmup_steps: int = field(default=100, metadata={"min": 0})
     step_epochs: int = field(default=200, metadata={"min": 1})
     step_gamma: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
     grad_clip: float = field(default=1.0, metadata={"min": 0.0, "help": "max gradient norm; 0 = off"})

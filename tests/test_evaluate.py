@@ -8,14 +8,12 @@ import torch
 from pipeline import evaluate
 from pipeline.loader import PairDataset, make_loader
 from pipeline.params import parse_params
-from sacpose.config import LossConfig, ModelConfig
 from sacpose.model import SACPose
 from sacpose.training import rotation_errors
 from tests.synthetic_views import build_packed
+from tests.tiny import TINY_LOSS, TINY_MODEL
 
-TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
-                   decoder_dim=16)
+TINY = TINY_MODEL
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +24,7 @@ def packed(tmp_path_factory):
 @pytest.mark.parametrize("canonical", [False, True])
 def test_model_predictions_are_unfolded_to_the_packed_frames(packed, canonical):
     torch.manual_seed(0)
-    model = SACPose(replace(TINY, canonical_inplane=canonical), LossConfig()).eval()
+    model = SACPose(replace(TINY, canonical_inplane=canonical), TINY_LOSS).eval()
     params = parse_params({"train": {"batch_size": 5}})
     split_dir = packed["shards"] / "test"
     dataset = PairDataset(split_dir, 32, augment=False)
@@ -52,8 +50,8 @@ def test_further_models_are_scored_on_the_same_pairs(packed, monkeypatch):
     """evaluate.compare_models: e.g. the `global` ablation beside the main model, same pairs, same table."""
     monkeypatch.setattr(evaluate, "SHARDS", packed["shards"])
     torch.manual_seed(0)
-    models = {"sacpose": SACPose(TINY, LossConfig()).eval(),
-              "global": SACPose(replace(TINY, regression="global", canonical_inplane=True), LossConfig()).eval()}
+    models = {"sacpose": SACPose(TINY, TINY_LOSS).eval(),
+              "global": SACPose(replace(TINY, regression="global", canonical_inplane=True), TINY_LOSS).eval()}
     params = parse_params({"model": {"image_size": 32}, "evaluate": {"baselines": ["identity", "canonical"]}})
     report, curves, rows = evaluate.evaluate_split("test", models, params, torch.device("cpu"))
     assert list(report) == ["sacpose", "global", "identity", "canonical"] == list(curves)

@@ -7,17 +7,16 @@ from dataclasses import replace
 import pytest
 import torch
 
-from sacpose import LossConfig, ModelConfig, SACPose, model_preset, random_rotations
+from sacpose import PRESETS, LossConfig, ModelConfig, SACPose, model_preset, random_rotations
 from sacpose.backbone import ViTBackbone
 from sacpose.heads import lift_to_query_frame
 from sacpose.keypoints import LearnedKeypoints
 from sacpose.losses import geometry_loss, points_loss
 from sacpose.perceptual import VGG19_LAYOUT, _conv_indices
+from tests.tiny import TINY_LOSS, TINY_MODEL
 
 # Small enough for fast forward+backward, large enough to hold every module of the paper.
-TINY = ModelConfig(embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   n_kpt=8, keypoint_depth=1, keypoint_heads=2, correspondence_depth=1,
-                   correspondence_heads=2, decoder_dim=16)
+TINY = replace(TINY_MODEL, image_size=64)
 
 
 def make_batch(B: int, S: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -42,8 +41,10 @@ def is_rotation(R: torch.Tensor) -> bool:
 # ----------------------------------------------------------------------------- config
 
 def test_presets_are_data_over_one_builder():
-    assert model_preset("default") == ModelConfig()
+    # the defaults are params.yaml's (tests/test_params.py); a preset changes only what it lists
+    assert PRESETS["default"] == {} and model_preset("default", depth=3) == replace(ModelConfig(), depth=3)
     croco = model_preset("croco_vitb")
+    assert croco.patch_embed == "linear"  # CroCo checkpoints hold a linear patch projection
     assert (croco.embed_dim, croco.depth, croco.num_heads, croco.image_size, croco.patch_size) == (768, 12, 12, 224, 16)
     assert model_preset("croco_vitb", n_kpt=16).n_kpt == 16
     with pytest.raises(ValueError, match="unknown model preset 'vit_huge'"):
@@ -77,8 +78,9 @@ def test_forward_shapes_default():
     cfg = ModelConfig()
     model = SACPose(cfg)
     b = make_batch(2, cfg.image_size)
-    check_shapes(model(b["query"], b["ref"]), 2, 48, cfg.image_size, cfg.grid_size ** 2, D=2)
-    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, 48, cfg.image_size, cfg.grid_size ** 2, D=4)
+    K = cfg.num_keypoints
+    check_shapes(model(b["query"], b["ref"]), 2, K, cfg.image_size, cfg.grid_size ** 2, D=2)
+    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, K, cfg.image_size, cfg.grid_size ** 2, D=4)
     model.eval()
     R = model.predict_rotation(b["query"], b["ref"])
     assert R.shape == (2, 3, 3) and not R.requires_grad and is_rotation(R)
@@ -86,7 +88,7 @@ def test_forward_shapes_default():
 
 def test_forward_shapes_croco_vitb():
     cfg = model_preset("croco_vitb")
-    model = SACPose(cfg).eval()
+    model = SACPose(cfg, TINY_LOSS).eval()  # ray points: no depth-supervised terms
     b = make_batch(1, 224)
     with torch.no_grad():
         out = model(b["query"], b["ref"])
@@ -95,7 +97,7 @@ def test_forward_shapes_croco_vitb():
 
 
 def test_batch_input_contract_and_symmetric_losses_are_finite():
-    model = SACPose(TINY)
+    model = SACPose(TINY, TINY_LOSS)
     losses = model.compute_losses(make_batch(3, TINY.image_size))
     assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "rot_error_deg"}
     assert all(torch.isfinite(v) for v in losses.values())
@@ -128,7 +130,7 @@ ABLATIONS = [
 def test_ablation_switch_builds_and_trains(name, model_kw, loss_kw):
     torch.manual_seed(0)
     cfg = replace(TINY, **model_kw)
-    model = SACPose(cfg, LossConfig(**loss_kw))
+    model = SACPose(cfg, replace(TINY_LOSS, **loss_kw))
     b = make_batch(2, cfg.image_size)
     losses = model.compute_losses(b)
     losses["loss"].backward()
@@ -144,7 +146,7 @@ def test_ablation_switch_builds_and_trains(name, model_kw, loss_kw):
 
 
 def test_random_keypoints_are_fixed_in_eval_and_fresh_in_training():
-    model = SACPose(replace(TINY, keypoints="random"))
+    model = SACPose(replace(TINY, keypoints="random"), TINY_LOSS)
     b = make_batch(1, TINY.image_size)
     model.eval()
     assert torch.equal(model(b["query"], b["ref"])["keypoints"], model(b["query"], b["ref"])["keypoints"])
@@ -179,7 +181,7 @@ def test_croco_weights_load(tmp_path):
     ckpt = croco_checkpoint(TINY)
     path = tmp_path / "croco.pth"
     torch.save(ckpt, path)
-    model = SACPose(replace(TINY, backbone_weights=str(path)))
+    model = SACPose(replace(TINY, backbone_weights=str(path)), TINY_LOSS)
     for k, v in model.backbone.state_dict().items():
         assert torch.equal(v, ckpt["model"][k]), k
 
@@ -193,14 +195,14 @@ def test_croco_weights_wrong_keys_and_shapes_raise(tmp_path):
     torch.save(ckpt, path)
     with pytest.raises(ValueError, match=r"(?s)missing keys \(1\): enc_blocks\.0\.attn\.qkv\.weight"
                                          r".*unexpected keys \(1\): enc_pos_embed"):
-        SACPose(replace(TINY, backbone_weights=str(path)))
+        SACPose(replace(TINY, backbone_weights=str(path)), TINY_LOSS)
     wide = croco_checkpoint(replace(TINY, embed_dim=64, num_heads=4))
     torch.save(wide, path)
     with pytest.raises(ValueError, match=r"mis-shaped keys \(\d+\): .*"
                                          r"patch_embed\.proj\.weight: file \(64, 3, 16, 16\)"):
-        SACPose(replace(TINY, backbone_weights=str(path)))
+        SACPose(replace(TINY, backbone_weights=str(path)), TINY_LOSS)
     with pytest.raises(FileNotFoundError, match="model.backbone_weights"):
-        SACPose(replace(TINY, backbone_weights=str(tmp_path / "missing.pth")))
+        SACPose(replace(TINY, backbone_weights=str(tmp_path / "missing.pth")), TINY_LOSS)
 
 
 def test_croco_vitb_backbone_has_croco_encoder_names():
@@ -217,7 +219,7 @@ def test_croco_vitb_backbone_has_croco_encoder_names():
 
 def test_backbone_weights_unset_is_logged(caplog):
     with caplog.at_level(logging.INFO, logger="sacpose"):
-        model = SACPose(TINY)
+        model = SACPose(TINY, TINY_LOSS)
     assert model.perceptual is None
     assert "perceptual loss off: loss.vgg_weights not set" in caplog.text
     assert "backbone randomly initialised" in caplog.text
@@ -232,7 +234,7 @@ def test_vgg_perceptual_from_local_file(tmp_path):
     state["classifier.0.weight"] = torch.zeros(2, 2)  # torchvision extras are ignored
     path = tmp_path / "vgg19.pth"
     torch.save(state, path)
-    model = SACPose(TINY, LossConfig(vgg_weights=str(path)))
+    model = SACPose(TINY, replace(TINY_LOSS, vgg_weights=str(path)))
     assert model.perceptual is not None and not any("perceptual" in k for k in model.state_dict())
     assert len([c for c in VGG19_LAYOUT if c != "M"]) == 16
     b = make_batch(1, TINY.image_size)
@@ -242,7 +244,7 @@ def test_vgg_perceptual_from_local_file(tmp_path):
     del state["features.34.weight"]
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"missing keys: \['features\.34\.weight'\]"):
-        SACPose(TINY, LossConfig(vgg_weights=str(path)))
+        SACPose(TINY, replace(TINY_LOSS, vgg_weights=str(path)))
 
 
 # ----------------------------------------------------------------------------- keypoints and surface points

@@ -6,7 +6,9 @@ import pytest
 import yaml
 
 from pipeline.config import to_mapping
-from pipeline.params import Params, ParamsError, load_params, parse_params, section_digest
+from pipeline.params import (Params, ParamsError, apply_profile, load_params, parse_params, profile_overrides,
+                             section_digest)
+from sacpose.config import model_preset
 
 
 def test_repository_params_load_and_name_every_setting(repo_root):
@@ -76,12 +78,19 @@ def test_section_digest_is_stable_and_sensitive():
     assert section_digest(a.render) == section_digest(b.render)
 
 
+def test_code_defaults_are_params_yaml(repo_root):
+    # params.yaml is where every default lives; the dataclass defaults (for library users:
+    # SACPose(), RenderConfig() ...) must say the same, or a library user trains another model
+    assert Params() == load_params(repo_root / "params.yaml")
+
+
 def test_paper_profile_is_valid_and_has_the_papers_settings(repo_root):
-    paper = load_params(repo_root / "profiles" / "paper.yaml")
+    paper = load_params(repo_root / "params.yaml", profile=repo_root / "profiles" / "paper.yaml")
     assert (paper.model.image_size, paper.model.embed_dim, paper.model.depth, paper.model.num_heads) == (224, 768, 12, 12)
     assert (paper.train.optimizer, paper.train.lr, paper.train.batch_size, paper.train.epochs) == ("adam", 2e-4, 80, 400)
     assert paper.render.image_size == 512 and paper.render.blender.samples == 128
-    # the switches the profile exists for: the paper's model, none of the CPU default's additions
+    # the library's croco_vitb preset is the same model, less the keypoint encoder and the gradient floor
+    assert paper.model == model_preset("croco_vitb", keypoint_encoder=False, svd_gradient_floor=1e-6)
     m, loss = paper.model, paper.loss
     assert (m.keypoints, m.n_kpt, m.patch_embed, m.canonical_inplane, m.keypoint_encoder, m.points) == \
         ("learned", 48, "linear", False, False, "ray")
@@ -102,3 +111,36 @@ def test_a_stage_with_bad_params_says_so_in_one_line_and_exits_2(tmp_path):
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: render.backend: 'blendr' is not one of "), \
         result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_profile_lists_only_what_it_changes(repo_root):
+    base = yaml.safe_load((repo_root / "params.yaml").read_text())
+    profile = yaml.safe_load((repo_root / "profiles" / "paper.yaml").read_text())
+
+    def unchanged(b, p, prefix=""):
+        out = []
+        for key, value in p.items():
+            if isinstance(value, dict):
+                out += unchanged(b[key], value, f"{prefix}{key}.")
+            elif b[key] == value:
+                out.append(prefix + key)
+        return out
+
+    assert unchanged(base, profile) == []
+    assert "model.svd_gradient_floor=1.0e-06" in profile_overrides(base, profile)
+    with pytest.raises(ParamsError, match=r"paper.yaml: model.embed_dimm: not a key of the base params file"):
+        apply_profile(base, {"model": {"embed_dimm": 8}}, "paper.yaml")
+
+
+def test_a_stage_whose_section_is_missing_says_so_in_one_line_and_exits_2(tmp_path, repo_root):
+    import subprocess
+    import sys
+    params = yaml.safe_load((repo_root / "params.yaml").read_text())
+    del params["split"]
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    result = subprocess.run([sys.executable, "-m", "pipeline.split", "--params", str(path)], capture_output=True,
+                            text=True, cwd=repo_root, timeout=120)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == [f"error: {path}: section split: missing (this stage reads it; see params.yaml)"], result.stderr

@@ -13,13 +13,11 @@ from render import RenderConfig, make_renderer
 from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting
 from sacpose.checkpoint import FORMAT_VERSION, load_model, save_model
-from sacpose.config import LossConfig, ModelConfig
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
+from tests.tiny import TINY_LOSS, TINY_MODEL
 
-TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
-                   decoder_dim=16)
+TINY = TINY_MODEL
 
 
 def _camera(position, size=96):
@@ -39,7 +37,7 @@ def files(tmp_path_factory):
         cv2.imwrite(str(root / f"{name}_rgb.jpg"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(root / f"{name}_mask.png"), view.mask.astype(np.uint8) * 255)
     torch.manual_seed(0)
-    save_model(root / "model.pt", SACPose(TINY, LossConfig()),
+    save_model(root / "model.pt", SACPose(TINY, TINY_LOSS),
                {"model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
                           "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2,
                           "correspondence_depth": 1, "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
@@ -124,10 +122,10 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
 
     root, _ = files
     torch.manual_seed(0)
-    model = SACPose(replace(TINY, canonical_inplane=True), LossConfig()).eval()
+    model = SACPose(replace(TINY, canonical_inplane=True), TINY_LOSS).eval()
     query, ref = read_rgba(root / "query.png"), read_rgba(root / "ref.png")
     base = predict(model, query, ref).dR
-    plain = SACPose(TINY, LossConfig()).eval()
+    plain = SACPose(TINY, TINY_LOSS).eval()
     plain_base = predict(plain, query, ref).dR
 
     def error(a, b):

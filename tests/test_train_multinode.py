@@ -19,13 +19,12 @@ import yaml
 
 import netns
 from synthetic_views import build_packed
+from tests.tiny import tiny_params_sections
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(netns.loopback_only_problem() is not None,
                                                    reason=str(netns.loopback_only_problem()))]
 TINY = {
-    "model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
-              "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2, "correspondence_depth": 1,
-              "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
+    **tiny_params_sections(),
     "train": {"epochs": 1, "batch_size": 2, "max_steps": 4, "warmup_steps": 0, "log_every_steps": 1,
               "workers": 0},
 }

@@ -7,13 +7,11 @@ import torch
 import torch.multiprocessing as mp
 from torch.utils.data import DataLoader, Dataset
 
-from sacpose.config import LossConfig, ModelConfig
 from sacpose.model import SACPose
 from sacpose.training import NonFiniteLoss, TrainConfig, train
+from tests.tiny import TINY_LOSS, TINY_MODEL
 
-TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
-                   decoder_dim=16)
+TINY = TINY_MODEL
 
 
 class RandomPairs(Dataset):
@@ -44,7 +42,7 @@ class RandomPairs(Dataset):
 
 def _model(seed=0):
     torch.manual_seed(seed)
-    return SACPose(TINY, LossConfig())
+    return SACPose(TINY, TINY_LOSS)
 
 
 def _cfg(**kw):

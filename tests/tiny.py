@@ -1,0 +1,23 @@
+"""The tiny model every fast test trains or runs: one place, every value it relies on spelled out.
+
+ModelConfig's defaults are params.yaml's (the CPU pipeline); the tiny model instead keeps the
+paper's structure (learned keypoints, ray points, linear patches, no canonical turn) at the
+smallest sizes, and its loss has no depth-supervised terms (the fast tests pack no depth).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from pipeline.config import to_mapping
+from sacpose.config import LossConfig, ModelConfig
+
+TINY_MODEL = ModelConfig(
+    image_size=32, patch_embed="linear", canonical_inplane=False, embed_dim=32, depth=1, num_heads=2,
+    interaction_depth=1, interaction_heads=2, keypoints="learned", n_kpt=8, keypoint_depth=1, keypoint_heads=2,
+    correspondence_depth=1, correspondence_heads=2, decoder_dim=16, points="ray", keypoint_encoder=True)
+TINY_LOSS = LossConfig(geometry_weight=0.0, match_weight=0.0)
+
+
+def tiny_params_sections(**model_overrides) -> dict:
+    """The ``model:`` and ``loss:`` sections of a params file for the tiny model."""
+    return {"model": to_mapping(replace(TINY_MODEL, **model_overrides)), "loss": to_mapping(TINY_LOSS)}
