@@ -1,54 +1,125 @@
-# The pipeline: meshes -> render -> split -> pack -> train -> evaluate.
+# The pipeline: meshes -> render -> split -> pack -> train -> evaluate -> report.
 # Each stage lists the code it runs, the params keys it reads and the outputs it writes,
-# so `dvc repro` reruns exactly the stages a change affects.
+# so `dvc repro` reruns exactly the stages a change affects. Every path is declared once, in
+# `paths` below; each stage's command passes its paths to the stage (no stage script names one).
+# tests/test_stage_deps.py fails when a stage's deps miss a file of its import closure.
+vars:
+  - paths:
+      meshes: data/meshes
+      views: data/views
+      views_work: data/views.work
+      split: data/split.json
+      shards: data/shards
+      model: models/sacpose.pt
+      checkpoint: models/checkpoints/last.pt
+      live: dvclive
+      eval: metrics/eval.json
+      predictions: metrics/predictions.parquet
+      plots: metrics/plots
+      reports: reports
+
 stages:
   meshes:
-    cmd: python -m pipeline.meshes
+    cmd: python -m pipeline.meshes --out ${paths.meshes}
     deps:
       # the team's mesh sets (meshes.source: meshsets/<set>): hashed, so a new or edited mesh reruns
       - meshsets
+      # the params contract every stage loads
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render/__init__.py
+      - render/config.py
+      - sacpose/__init__.py
+      - sacpose/config.py
+      # the stage (meshsets imports views_release, which renders through the views pool)
       - pipeline/meshes.py
       - pipeline/meshsets.py
       - pipeline/procedural.py
       - pipeline/objaverse.py
       - pipeline/views_release.py
+      - pipeline/views.py
+      - pipeline/executors.py
+      - pipeline/shards.py
+      - render
+      - sacpose/preprocess.py
     params:
       - meshes
     outs:
-      - data/meshes
+      - ${paths.meshes}
   render:
     # Renders into data/views.work (not a DVC output: kept between runs, so an interrupted render
     # resumes and added objects render alone) and publishes data/views from it as hard links.
-    cmd: python -m pipeline.render --work data/views.work
+    cmd: python -m pipeline.render --index ${paths.meshes}/index.parquet --out ${paths.views} --work ${paths.views_work}
     deps:
-      - data/meshes
+      - ${paths.meshes}
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render
+      - sacpose/__init__.py
+      - sacpose/config.py
       - pipeline/render.py
+      - pipeline/meshsets.py
+      - pipeline/procedural.py
+      - pipeline/objaverse.py
       - pipeline/views.py
       - pipeline/executors.py
       - pipeline/views_release.py
-      - render
+      - pipeline/shards.py
+      - sacpose/preprocess.py
     params:
       - render
     outs:
       # No persist: the run cache restores only stages without persistent outputs. Each
       # shard carries a key (params digest, mesh sha256, transform); the stage re-renders or
       # deletes any shard in the work folder whose key does not match.
-      - data/views
+      - ${paths.views}
   split:
-    cmd: python -m pipeline.split
+    cmd: python -m pipeline.split --index ${paths.meshes}/index.parquet --out ${paths.split}
     deps:
-      - data/meshes/index.parquet
+      - ${paths.meshes}/index.parquet
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render
+      - sacpose/__init__.py
+      - sacpose/config.py
       - pipeline/split.py
       - pipeline/splits.py
+      # split reads the index through pipeline.meshsets (which imports the views pool)
+      - pipeline/meshsets.py
+      - pipeline/procedural.py
+      - pipeline/objaverse.py
+      - pipeline/views_release.py
+      - pipeline/views.py
+      - pipeline/executors.py
+      - pipeline/shards.py
+      - sacpose/preprocess.py
     params:
       - split
     outs:
-      - data/split.json
+      - ${paths.split}
   pack:
-    cmd: python -m pipeline.pack
+    cmd: python -m pipeline.pack --views ${paths.views} --split ${paths.split} --out ${paths.shards}
     deps:
-      - data/views
-      - data/split.json
+      - ${paths.views}
+      - ${paths.split}
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render/__init__.py
+      - render/config.py
+      - sacpose/__init__.py
+      - sacpose/config.py
       - pipeline/pack.py
       - pipeline/pairs.py
       - pipeline/shards.py
@@ -58,12 +129,22 @@ stages:
     params:
       - pack
     outs:
-      - data/shards
+      - ${paths.shards}
   train:
-    cmd: python -m pipeline.train
+    cmd: >-
+      python -m pipeline.train --shards ${paths.shards} --split ${paths.split} --model ${paths.model}
+      --checkpoint ${paths.checkpoint} --live ${paths.live}
     deps:
-      - data/shards/train
-      - data/shards/val
+      - ${paths.shards}/train
+      - ${paths.shards}/val
+      - ${paths.split}
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render/__init__.py
+      - render/config.py
       - pipeline/train.py
       - pipeline/loader.py
       - pipeline/augment.py
@@ -74,24 +155,35 @@ stages:
       - loss
       - train
     outs:
-      - models/sacpose.pt
+      - ${paths.model}
       # models/checkpoints/ (resume after an interruption, fingerprinted by params and data)
       # is deliberately no output: a persistent output would keep the run cache from
-      # restoring this stage on another machine.
+      # restoring this stage on another machine. Nor is the model's provenance sidecar.
     metrics:
-      - dvclive/metrics.json:
+      - ${paths.live}/metrics.json:
           cache: false
     plots:
-      - dvclive/plots:
+      - ${paths.live}/plots:
           cache: false
   evaluate:
-    cmd: python -m pipeline.evaluate
+    cmd: >-
+      python -m pipeline.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
+      --predictions ${paths.predictions} --plots ${paths.plots}
     deps:
-      - models/sacpose.pt
-      - data/shards/test
-      - data/shards/val
+      - ${paths.model}
+      - ${paths.shards}/test
+      - ${paths.shards}/val
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render/__init__.py
+      - render/config.py
       - pipeline/evaluate.py
       - pipeline/loader.py
+      - pipeline/augment.py
+      - pipeline/shards.py
       - sacpose
     params:
       - evaluate
@@ -101,27 +193,42 @@ stages:
     # cache: false outputs other than metrics and plots keep DVC from saving a stage to the run
     # cache, so metrics/plots (committed to git) is declared a plot and reports/ is cached.
     outs:
-      - metrics/predictions.parquet
+      - ${paths.predictions}
     metrics:
-      - metrics/eval.json:
+      - ${paths.eval}:
           cache: false
     plots:
-      - metrics/plots:
+      - ${paths.plots}:
           cache: false
   report:
-    cmd: python -m pipeline.report
+    cmd: >-
+      python -m pipeline.report --metrics ${paths.eval} --predictions ${paths.predictions} --plots ${paths.plots}
+      --test-shards ${paths.shards}/test --live-plots ${paths.live}/plots/metrics --out ${paths.reports}
     deps:
-      - metrics/eval.json
-      - metrics/predictions.parquet
-      - data/shards/test
-      - dvclive/plots/metrics
+      - ${paths.eval}
+      - ${paths.predictions}
+      - ${paths.plots}
+      - ${paths.shards}/test
+      - ${paths.live}/plots/metrics
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render/__init__.py
+      - render/config.py
+      - sacpose/__init__.py
+      - sacpose/config.py
       - pipeline/report.py
       - pipeline/loader.py
+      - pipeline/augment.py
+      - pipeline/shards.py
+      - sacpose/preprocess.py
     params:
       - evaluate.seed
       - train.log_every_steps
     outs:
-      - reports
+      - ${paths.reports}
 
 plots:
   - "Unseen categories: accuracy vs threshold":

@@ -6,6 +6,7 @@ import logging
 import sys
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 from pipeline.config import ParamsError
 from pipeline.params import Params, load_params
@@ -34,6 +35,11 @@ def start_stage(parser: argparse.ArgumentParser, argv=None,
     except ParamsError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def add_path(parser: argparse.ArgumentParser, flag: str, help: str) -> None:
+    """A required path argument: dvc.yaml's stage command passes it, so each path is declared once."""
+    parser.add_argument(flag, type=Path, required=True, help=f"{help} (dvc.yaml names it)")
 
 
 @contextmanager

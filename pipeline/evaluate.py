@@ -1,12 +1,13 @@
 """Stage ``evaluate``: the unseen-category scoreboard, model beside baselines on the same pairs.
 
-    python -m pipeline.evaluate [--params params.yaml]
+    python -m pipeline.evaluate [--params params.yaml] --shards data/shards --model models/sacpose.pt \
+        --metrics metrics/eval.json --predictions metrics/predictions.parquet --plots metrics/plots
 
-For ``test`` (unseen categories) and ``val`` (seen categories): mAE, median, Acc@15 and
-Acc@30, overall, per category and per ground-truth angle bin, for the model and every
-baseline in ``evaluate.baselines``, in ``metrics/eval.json``; per-pair predictions in
-``metrics/predictions.parquet``; accuracy-vs-threshold and error-vs-angle plots under
-``metrics/plots/`` (JSON for ``dvc plots``, PNG for the README).
+(dvc.yaml's command names every path.) For ``test`` (unseen categories) and ``val`` (seen
+categories): mAE, median, Acc@15 and Acc@30, overall, per category and per ground-truth
+angle bin, for the model and every baseline in ``evaluate.baselines``, in ``--metrics``;
+per-pair predictions in ``--predictions``; accuracy-vs-threshold and error-vs-angle plots
+under ``--plots`` (JSON for ``dvc plots``, PNG for the README).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.cli import add_path, stage_parser, start_stage, timed
 from pipeline.loader import PairDataset, make_loader
 from pipeline.params import Params
 from pipeline.shards import decode_view
@@ -37,11 +38,19 @@ from sacpose.training import resolve_device, rotation_errors
 
 log = logging.getLogger("pipeline.evaluate")
 SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
-SHARDS = Path("data/shards")
-MODEL_PATH = Path("models/sacpose.pt")
-METRICS = Path("metrics")
 SIFT_SIZE = 224  # SIFT gets the protocol's crop size, not the small model input: its best chance
 MODEL_NAME = "sacpose"
+
+
+@dataclass(frozen=True)
+class EvaluatePaths:
+    """What the evaluate stage reads and writes (dvc.yaml's command passes each)."""
+
+    shards: Path       # packed splits: test/ and val/
+    model: Path        # the trained model file
+    metrics: Path      # eval.json: the scoreboard
+    predictions: Path  # per-pair predictions (parquet)
+    plots: Path        # folder of the dvc plots JSON and PNGs
 
 
 @dataclass
@@ -120,14 +129,15 @@ def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
     return angular_error_deg(torch.from_numpy(dR_gt), torch.from_numpy(np.asarray(dR_pred, dtype=np.float64))).numpy()
 
 
-def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device: torch.device):
+def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device):
     # Only the pairs, poses and stored views are read here; each model's loader has its own input size.
-    dataset = PairDataset(SHARDS / name, SIFT_SIZE, augment=False, seed=params.pack.seed)
+    dataset = PairDataset(split_dir, SIFT_SIZE, augment=False, seed=params.pack.seed)
+    name = dataset.split
     dR_gt = ground_truth(dataset)
     gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     methods: dict[str, MethodResult] = {}
     for method, model in models.items():
-        methods[method] = run_model(model, SHARDS / name, params, device)
+        methods[method] = run_model(model, split_dir, params, device)
     if "identity" in params.evaluate.baselines:
         methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
     if "canonical" in params.evaluate.baselines:
@@ -189,10 +199,10 @@ PREDICTIONS_SCHEMA = pa.schema([
 ])
 
 
-def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
+def run(params: Params, paths: EvaluatePaths) -> dict:
     device = resolve_device(params.train.device)
     models = {}
-    named = [(MODEL_NAME, model_path)] + [(Path(p).stem, Path(p)) for p in params.evaluate.compare_models]
+    named = [(MODEL_NAME, paths.model)] + [(Path(p).stem, Path(p)) for p in params.evaluate.compare_models]
     for name, path in named:
         if path.is_file():
             models[name], checkpoint = load_model(path, device)
@@ -201,26 +211,34 @@ def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
             log.warning("%s not found: %s is not scored", path, name)
     report, rows = {}, []
     for split in ("test", "val"):
-        if not (SHARDS / split / "manifest.json").is_file():
+        if not (paths.shards / split / "manifest.json").is_file():
             log.warning("no %s split packed; skipped", split)
             continue
-        report[split], curves, split_rows = evaluate_split(split, models, params, device)
+        report[split], curves, split_rows = evaluate_split(paths.shards / split, models, params, device)
         rows += split_rows
-        write_plots(split, curves, METRICS / "plots", params.evaluate.angle_bin_deg)
+        write_plots(split, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
                      summary["acc15"] or 0.0, summary["acc30"] or 0.0)
-    METRICS.mkdir(parents=True, exist_ok=True)
-    (METRICS / "eval.json").write_text(json.dumps(report, indent=1, sort_keys=False))
-    pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), METRICS / "predictions.parquet")
+    for path in (paths.metrics, paths.predictions):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    paths.metrics.write_text(json.dumps(report, indent=1, sort_keys=False))
+    pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), paths.predictions)
     return report
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
+    parser = stage_parser(__doc__.splitlines()[0])
+    add_path(parser, "--shards", "packed splits (test/, val/)")
+    add_path(parser, "--model", "trained model file")
+    add_path(parser, "--metrics", "scoreboard JSON to write")
+    add_path(parser, "--predictions", "per-pair predictions parquet to write")
+    add_path(parser, "--plots", "folder for the plots")
+    args, params = start_stage(parser, argv, SECTIONS)
+    paths = EvaluatePaths(args.shards, args.model, args.metrics, args.predictions, args.plots)
     with timed(log, "evaluate"):
-        run(params)
+        run(params, paths)
     return 0
 
 

@@ -34,7 +34,8 @@ from tqdm import tqdm
 
 from pipeline.views import (ObjectResult, ObjectTask, RenderError, RunSummary, render_object, render_shard,
                             write_reject, write_result)
-from render import RenderConfig, make_renderer
+from render.base import make_renderer
+from render.config import RenderConfig
 
 log = logging.getLogger(__name__)
 

@@ -1,33 +1,32 @@
 """Stage ``meshes``: index, validate and normalise the configured mesh set.
 
-    python -m pipeline.meshes [--params params.yaml]
+    python -m pipeline.meshes [--params params.yaml] --out data/meshes
 
-Writes ``data/meshes/index.parquet`` (and the procedural set's GLB files beside it).
+Writes ``OUT/index.parquet`` (and the procedural set's GLB files beside it).
 """
 from __future__ import annotations
 
 import logging
 import sys
-from pathlib import Path
-
-from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.cli import add_path, stage_parser, start_stage, timed
 from pipeline.meshsets import MeshSetError, build_index, write_index
 
 log = logging.getLogger("pipeline.meshes")
 SECTIONS = ("meshes",)  # the params sections this stage reads (dvc.yaml: its params)
-OUT_DIR = Path("data/meshes")
 
 
 def main(argv=None) -> int:
-    args, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
+    parser = stage_parser(__doc__.splitlines()[0])
+    add_path(parser, "--out", "folder of the mesh index and the procedural set's GLB files")
+    args, params = start_stage(parser, argv, SECTIONS)
     try:
         with timed(log, "meshes"):
-            table = build_index(params.meshes, OUT_DIR)
+            table = build_index(params.meshes, args.out)
     except MeshSetError as err:
         log.error("%s", err)
         return 2
-    write_index(table, OUT_DIR / "index.parquet")
-    log.info("wrote %s: %d objects in %d categories", OUT_DIR / "index.parquet", table.num_rows,
+    write_index(table, args.out / "index.parquet")
+    log.info("wrote %s: %d objects in %d categories", args.out / "index.parquet", table.num_rows,
              len(set(table.column("category").to_pylist())))
     return 0
 

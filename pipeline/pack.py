@@ -1,6 +1,6 @@
 """Stage ``pack``: rendered views + split -> query/reference pairs in Arrow shards.
 
-    python -m pipeline.pack [--params params.yaml] [--views data/views] [--split data/split.json] [--out data/shards]
+    python -m pipeline.pack [--params params.yaml] --views data/views --split data/split.json --out data/shards
 
 Writes ``data/shards/{train,val,test}/`` (layout and its reasons: ``pipeline.shards``).
 Pairs come from ``pipeline.pairs``; test and val pairs get their fixed perturbations here,
@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline import augment
-from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.cli import add_path, stage_parser, start_stage, timed
 from pipeline.config import to_mapping
 from pipeline.pairs import eval_perturbations, relative_rotation, select_pairs
 from pipeline.params import PackConfig
@@ -307,9 +307,9 @@ def pack(views_dir: Path, split_path: Path, config: PackConfig, out_dir: Path) -
 
 def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
-    parser.add_argument("--views", type=Path, default=Path("data/views"), help="render output folder")
-    parser.add_argument("--split", type=Path, default=Path("data/split.json"), help="split document")
-    parser.add_argument("--out", type=Path, default=Path("data/shards"), help="folder for {train,val,test}/")
+    add_path(parser, "--views", "render output folder")
+    add_path(parser, "--split", "split document")
+    add_path(parser, "--out", "folder for {train,val,test}/")
     args, params = start_stage(parser, argv, SECTIONS)
     try:
         with timed(log, "pack"):

@@ -1,7 +1,7 @@
 """Stage ``render``: every usable object of the mesh index -> view shards with masks and rotations.
 
-    python -m pipeline.render [--params params.yaml] [--part I/N] [--index data/meshes/index.parquet]
-                              [--out data/views] [--work DIR] [--workers W] [--contact-sheet PNG]
+    python -m pipeline.render [--params params.yaml] [--part I/N] --index data/meshes/index.parquet
+                              --out data/views [--work DIR] [--workers W] [--contact-sheet PNG]
 
 Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
 ``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). With ``render.backend:
@@ -22,7 +22,7 @@ import logging
 import sys
 from pathlib import Path
 
-from pipeline.cli import stage_parser, start_stage
+from pipeline.cli import add_path, stage_parser, start_stage
 from pipeline.meshsets import read_index
 from pipeline.views import (RenderError, contact_sheet_from_views, parse_part, publish_views, render_index,
                             summary_line)
@@ -35,8 +35,8 @@ SECTIONS = ("render",)  # the params sections this stage reads (dvc.yaml: its pa
 def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
     parser.add_argument("--part", default="0/1", help="render every N-th object starting at I (default 0/1: all)")
-    parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index")
-    parser.add_argument("--out", type=Path, default=Path("data/views"), help="output folder")
+    add_path(parser, "--index", "mesh index")
+    add_path(parser, "--out", "output folder")
     parser.add_argument("--work", type=Path, default=None,
                         help="render into this folder (kept between runs) and publish --out from it")
     parser.add_argument("--workers", type=int, default=None, help="override render.workers (0 = cores)")

@@ -1,8 +1,10 @@
 """Stage ``report``: pictures a person would rather look at, and one static page.
 
-    python -m pipeline.report [--params params.yaml]
+    python -m pipeline.report [--params params.yaml] --metrics metrics/eval.json \
+        --predictions metrics/predictions.parquet --plots metrics/plots --test-shards data/shards/test \
+        --live-plots dvclive/plots/metrics --out reports
 
-Writes ``reports/``: ``test_pairs.png`` (test pairs as the model sees them: query,
+(dvc.yaml's command names every path.) Writes ``--out``: ``test_pairs.png`` (test pairs as the model sees them: query,
 reference, masks), ``qualitative_<category>.png`` (the paper's figure: the query with the
 pose drawn as axis arrows, ground truth in blue, prediction in green, R_query = dR^T R_ref,
 for the best, median and worst pair of each unseen category), ``curves_test.png``
@@ -17,22 +19,20 @@ import json
 import logging
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.cli import stage_parser, start_stage
+from pipeline.cli import add_path, stage_parser, start_stage
 from pipeline.loader import PairDataset, preview
 from pipeline.params import Params
 from sacpose.preprocess import fold_inplane
 
 log = logging.getLogger("pipeline.report")
 SECTIONS = ("evaluate", "train")  # the params sections this stage reads (dvc.yaml: its params)
-SHARDS = Path("data/shards")
-METRICS = Path("metrics")
-REPORTS = Path("reports")
 TILE = 192
 GT_COLOUR, PRED_COLOUR = (40, 90, 255), (30, 200, 60)  # RGB: blue, green
 
@@ -68,7 +68,7 @@ def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: st
     return np.concatenate([bar, row], axis=0)
 
 
-def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Path]:
+def qualitative(dataset: PairDataset, predictions, method: str, out: Path) -> dict[str, Path]:
     """Best, median and worst test pair of each category for ``method``; returns the PNG paths."""
     rows = [r for r in predictions if r["split"] == "test" and r["method"] == method]
     index_of = {int(pid): i for i, pid in enumerate(dataset.pairs["pair_id"])}
@@ -79,13 +79,10 @@ def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Pat
         tiles = [pose_tile(dataset, index_of[int(r["pair_id"])], np.asarray(r["dR_pred"]).reshape(3, 3),
                            f"{label}: {r['object_id']} error {r['error_deg']:.1f} deg (gt {r['gt_angle_deg']:.0f})")
                  for label, r in picks]
-        path = REPORTS / f"qualitative_{category}.png"
+        path = out / f"qualitative_{category}.png"
         cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=0), cv2.COLOR_RGB2BGR))
         written[category] = path
     return written
-
-
-LIVE_PLOTS = Path("dvclive/plots/metrics")
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -136,7 +133,7 @@ def metrics_table(report: dict) -> str:
     return f"<table id=\"metrics\">{head}{''.join(cells)}</table>"
 
 
-def write_page(report: dict, images: dict[str, Path]) -> Path:
+def write_page(report: dict, images: dict[str, Path], out: Path) -> Path:
     figures = "".join(f"<figure><img src=\"{html.escape(p.name)}\" alt=\"{html.escape(t)}\">"
                       f"<figcaption>{html.escape(t)}</figcaption></figure>" for t, p in images.items())
     page = f"""<!doctype html>
@@ -149,38 +146,57 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
 {figures}
 </body></html>
 """
-    path = REPORTS / "index.html"
+    path = out / "index.html"
     path.write_text(page)
     return path
 
 
-def run(params: Params) -> Path:
-    REPORTS.mkdir(parents=True, exist_ok=True)
-    report = json.loads((METRICS / "eval.json").read_text())
-    predictions = pq.read_table(METRICS / "predictions.parquet").to_pylist()
-    dataset = PairDataset(SHARDS / "test", TILE, augment=False)
+@dataclass(frozen=True)
+class ReportPaths:
+    """What the report stage reads and writes (dvc.yaml's command passes each)."""
+
+    metrics: Path      # eval.json (headline numbers)
+    predictions: Path  # per-pair predictions
+    plots: Path        # evaluate's plots folder (curves_test.png)
+    test_shards: Path  # the packed test split
+    live_plots: Path   # dvclive's plots/metrics folder
+    out: Path          # the report folder
+
+
+def run(params: Params, paths: ReportPaths) -> Path:
+    paths.out.mkdir(parents=True, exist_ok=True)
+    report = json.loads(paths.metrics.read_text())
+    predictions = pq.read_table(paths.predictions).to_pylist()
+    dataset = PairDataset(paths.test_shards, TILE, augment=False)
     rng = np.random.default_rng(params.evaluate.seed)
     chosen = np.sort(rng.choice(len(dataset), size=min(8, len(dataset)), replace=False))
-    images = {"test pairs as the model sees them (query, reference, masks)": REPORTS / "test_pairs.png"}
+    images = {"test pairs as the model sees them (query, reference, masks)": paths.out / "test_pairs.png"}
     cv2.imwrite(str(images[next(iter(images))]), cv2.cvtColor(preview(dataset, chosen), cv2.COLOR_RGB2BGR))
-    curves = METRICS / "plots" / "curves_test.png"
+    curves = paths.plots / "curves_test.png"
     if curves.is_file():
-        images["accuracy vs threshold and error vs angle, unseen categories"] = REPORTS / "curves_test.png"
-        shutil.copyfile(curves, REPORTS / "curves_test.png")
-    curve = learning_curve(LIVE_PLOTS, params.train.log_every_steps, REPORTS / "learning_curve.png")
+        images["accuracy vs threshold and error vs angle, unseen categories"] = paths.out / "curves_test.png"
+        shutil.copyfile(curves, paths.out / "curves_test.png")
+    curve = learning_curve(paths.live_plots, params.train.log_every_steps, paths.out / "learning_curve.png")
     if curve is not None:
         images["learning curve: training pairs and validation, mAE per epoch"] = curve
     method = "sacpose" if "sacpose" in report.get("test", {}) else next(iter(report.get("test", {"identity": 0})))
-    for category, path in qualitative(dataset, predictions, method).items():
+    for category, path in qualitative(dataset, predictions, method, paths.out).items():
         images[f"{category}: best, median and worst pair ({method})"] = path
-    page = write_page(report, images)
+    page = write_page(report, images, paths.out)
     log.info("wrote %s with %d images", page, len(images))
     return page
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
-    run(params)
+    parser = stage_parser(__doc__.splitlines()[0])
+    add_path(parser, "--metrics", "evaluate's scoreboard JSON")
+    add_path(parser, "--predictions", "evaluate's per-pair predictions")
+    add_path(parser, "--plots", "evaluate's plots folder")
+    add_path(parser, "--test-shards", "the packed test split")
+    add_path(parser, "--live-plots", "dvclive's plots/metrics folder")
+    add_path(parser, "--out", "report folder to write")
+    args, params = start_stage(parser, argv, SECTIONS)
+    run(params, ReportPaths(args.metrics, args.predictions, args.plots, args.test_shards, args.live_plots, args.out))
     return 0
 
 

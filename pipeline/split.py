@@ -1,6 +1,6 @@
 """Stage ``split``: hold out unseen test categories and seen-category validation objects.
 
-    python -m pipeline.split [--params params.yaml] [--index data/meshes/index.parquet] [--out data/split.json]
+    python -m pipeline.split [--params params.yaml] --index data/meshes/index.parquet --out data/split.json
 
 Reads the mesh index (``ok`` rows only), writes ``data/split.json`` (see ``pipeline.splits``).
 """
@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import logging
 import sys
-from pathlib import Path
 
-from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.cli import add_path, stage_parser, start_stage, timed
 from pipeline.meshsets import read_index
 from pipeline.splits import SplitError, make_split, write_split
 
@@ -20,8 +19,8 @@ SECTIONS = ("split",)  # the params sections this stage reads (dvc.yaml: its par
 
 def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
-    parser.add_argument("--index", type=Path, default=Path("data/meshes/index.parquet"), help="mesh index to split")
-    parser.add_argument("--out", type=Path, default=Path("data/split.json"), help="split document to write")
+    add_path(parser, "--index", "mesh index to split")
+    add_path(parser, "--out", "split document to write")
     args, params = start_stage(parser, argv, SECTIONS)
     if not args.index.is_file():
         log.error("%s: mesh index not found (run `python -m pipeline.meshes` first)", args.index)

@@ -1,13 +1,14 @@
 """Stage ``train``: SAC-Pose from the packed shards.
 
-    python -m pipeline.train [--params params.yaml]
-    torchrun --nproc_per_node=N -m pipeline.train     # DistributedDataParallel
+    python -m pipeline.train [--params params.yaml] --shards data/shards --split data/split.json \
+        --model models/sacpose.pt --checkpoint models/checkpoints/last.pt --live dvclive
+    torchrun --nproc_per_node=N -m pipeline.train ...     # DistributedDataParallel
 
-Reads ``data/shards/train`` (and ``val`` for per-epoch validation), writes
-``models/sacpose.pt`` (weights, resolved params, split digest: the same code, params and data
-give the same bytes), ``models/sacpose.provenance.json`` (the git commit; not hashed by DVC) and keeps
-``models/checkpoints/last.pt``: a rerun after an interruption resumes from it. Logs every
-loss term, the learning rate and pairs/s with dvclive under ``dvclive/``.
+(dvc.yaml's command names every path.) Reads ``SHARDS/train`` (and ``val`` for per-epoch
+validation), writes ``MODEL`` (weights, resolved params, split digest: the same code, params
+and data give the same bytes), ``MODEL``'s ``.provenance.json`` sidecar (the git commit; not
+hashed by DVC) and keeps ``CHECKPOINT``: a rerun after an interruption resumes from it. Logs
+every loss term, the learning rate and pairs/s with dvclive under ``LIVE``.
 """
 from __future__ import annotations
 
@@ -15,11 +16,12 @@ import json
 import logging
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from pipeline.cli import stage_parser, start_stage, timed
+from pipeline.cli import add_path, stage_parser, start_stage, timed
 from pipeline.config import to_mapping
 from pipeline.files import write_atomic
 from pipeline.loader import make_loader
@@ -30,11 +32,22 @@ from sacpose.training import distributed_context, load_checkpoint, seed_everythi
 
 log = logging.getLogger("pipeline.train")
 SECTIONS = ("model", "loss", "train")  # the params sections this stage reads (dvc.yaml: its params)
-SHARDS = Path("data/shards")
-MODEL_PATH = Path("models/sacpose.pt")
-PROVENANCE_PATH = Path("models/sacpose.provenance.json")  # not a DVC output: provenance only
-CHECKPOINT = Path("models/checkpoints/last.pt")
-LIVE_DIR = Path("dvclive")
+
+
+@dataclass(frozen=True)
+class TrainPaths:
+    """What the train stage reads and writes (dvc.yaml's command passes each)."""
+
+    shards: Path      # packed splits: train/ (and val/)
+    split: Path       # split document: its digest goes into the model file
+    model: Path       # the model file (a DVC output)
+    checkpoint: Path  # resumable checkpoint (deliberately no DVC output)
+    live: Path        # dvclive folder
+
+    @property
+    def provenance(self) -> Path:
+        """The model's provenance sidecar (git commit): beside the model, not hashed by DVC."""
+        return self.model.with_name(self.model.stem + ".provenance.json")
 
 
 def code_version() -> str:
@@ -55,16 +68,15 @@ def data_digest(split_dir: Path) -> str:
     return manifest.get("digest") or section_digest(manifest)
 
 
-def split_digest() -> str:
+def split_digest(path: Path) -> str:
     """The digest split.json records of itself (what the train/val/test objects were)."""
-    path = Path("data/split.json")
     return json.loads(path.read_text()).get("digest", "") if path.is_file() else ""
 
 
-def fingerprint(params: Params) -> str:
+def fingerprint(params: Params, shards: Path) -> str:
     """What a checkpoint must match to be resumed: model, loss, train params and the data."""
     parts = [section_digest(params.model), section_digest(params.loss), section_digest(params.train),
-             data_digest(SHARDS / "train")]
+             data_digest(shards / "train")]
     return "-".join(p[:12] for p in parts)
 
 
@@ -84,43 +96,51 @@ def build_model(params: Params) -> SACPose:
     return SACPose(params.model, params.loss)
 
 
-def run(params: Params) -> SACPose:
+def run(params: Params, paths: TrainPaths) -> SACPose:
     cfg = params.train
     rank, world = distributed_context()
     seed_everything(cfg.seed, cfg.deterministic)
-    train_loader = make_loader(SHARDS / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
+    train_loader = make_loader(paths.shards / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
                                seed=cfg.seed, rank=rank, world_size=world, inplane_p=cfg.augment_inplane_p,
                                background_p=cfg.augment_background_p, canonical=params.model.canonical_inplane,
                                points_grid=params.model.grid_size if params.loss.geometry_weight > 0 else 0)
-    val_loader = make_loader(SHARDS / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
-                             rank=0, world_size=1, canonical=params.model.canonical_inplane) if (SHARDS / "val" / "manifest.json").is_file() else None
-    train_eval_loader = make_train_eval_loader(SHARDS / "train", params)
+    val_loader = make_loader(paths.shards / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
+                             rank=0, world_size=1, canonical=params.model.canonical_inplane) if (paths.shards / "val" / "manifest.json").is_file() else None
+    train_eval_loader = make_train_eval_loader(paths.shards / "train", params)
     model = build_model(params)
     log.info("model: %.2fM parameters, %d train pairs, %d steps per epoch on %d process(es)",
              sum(p.numel() for p in model.parameters()) / 1e6, len(train_loader.dataset), len(train_loader), world)
     live = None
     if rank == 0:
         from dvclive import Live
-        resuming = load_checkpoint(CHECKPOINT, fingerprint(params)) is not None
-        live = Live(dir=str(LIVE_DIR), resume=resuming, save_dvc_exp=False, dvcyaml=None)
+        resuming = load_checkpoint(paths.checkpoint, fingerprint(params, paths.shards)) is not None
+        live = Live(dir=str(paths.live), resume=resuming, save_dvc_exp=False, dvcyaml=None)
         live.log_params({"train": to_mapping(cfg), "model": to_mapping(params.model)})
-    model = train(model, train_loader, cfg, CHECKPOINT, fingerprint(params), val_loader=val_loader, live=live,
+    model = train(model, train_loader, cfg, paths.checkpoint, fingerprint(params, paths.shards), val_loader=val_loader, live=live,
                   train_eval_loader=train_eval_loader)
     if rank == 0:
         # The commit goes beside the model, not into it: the same code and data must give the same
         # bytes whatever commit they were run from (a README edit must not change dvc.lock).
-        save_model(MODEL_PATH, model, to_mapping(params), split_digest=split_digest())
-        write_atomic(PROVENANCE_PATH, json.dumps({"code_version": code_version(), "split_digest": split_digest()},
-                                                 indent=1).encode())
+        digest = split_digest(paths.split)
+        save_model(paths.model, model, to_mapping(params), split_digest=digest)
+        write_atomic(paths.provenance, json.dumps({"code_version": code_version(), "split_digest": digest},
+                                                  indent=1).encode())
         live.end()
-        log.info("wrote %s", MODEL_PATH)
+        log.info("wrote %s", paths.model)
     return model
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv, SECTIONS)
+    parser = stage_parser(__doc__.splitlines()[0])
+    add_path(parser, "--shards", "packed splits (train/, val/)")
+    add_path(parser, "--split", "split document (its digest goes into the model file)")
+    add_path(parser, "--model", "model file to write")
+    add_path(parser, "--checkpoint", "resumable checkpoint")
+    add_path(parser, "--live", "dvclive folder")
+    args, params = start_stage(parser, argv, SECTIONS)
+    paths = TrainPaths(args.shards, args.split, args.model, args.checkpoint, args.live)
     with timed(log, "train"):
-        run(params)
+        run(params, paths)
     return 0
 
 

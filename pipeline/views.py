@@ -38,8 +38,9 @@ import pyarrow as pa
 from pipeline.files import sha256_file, write_atomic
 from pipeline.procedural import stable_int
 from pipeline.shards import DEPTH_SCALE
-from render import RenderConfig, sample_cameras, sample_lighting
-from render.camera import Camera
+from render.camera import Camera, sample_cameras
+from render.config import RenderConfig
+from render.lighting import sample_lighting
 
 log = logging.getLogger(__name__)
 

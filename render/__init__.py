@@ -5,19 +5,25 @@
     with make_renderer(RenderConfig()) as renderer:
         views = renderer.render(mesh, cameras, sample_lighting(rng))
 
-Imports no other package of this repository (``sacpose``, ``pipeline``).
+Imports no other package of this repository (``sacpose``, ``pipeline``). Names are re-exported
+lazily (PEP 562), so ``import render.config`` (the params loader, in every stage) neither
+loads a backend nor makes a stage depend on one.
 """
-from render.base import MeshData, Renderer, View, make_renderer, mesh_data
-from render.camera import (Camera, inplane_rotation, intrinsics, look_at, make_camera, project_points, rot_z,
-                           sample_cameras, sample_directions)
-from render.config import BlenderConfig, RenderConfig
-from render.contact_sheet import contact_sheet
-from render.egl import RendererUnavailable, egl_problem, require_egl
-from render.lighting import DEFAULT_LIGHTING, Lighting, sample_lighting
+from importlib import import_module
 
-__all__ = [
-    "BlenderConfig", "Camera", "DEFAULT_LIGHTING", "contact_sheet", "Lighting", "MeshData", "RenderConfig", "Renderer",
-    "RendererUnavailable", "View", "egl_problem", "inplane_rotation", "intrinsics", "look_at", "make_camera",
-    "make_renderer", "mesh_data", "project_points", "require_egl", "rot_z", "sample_cameras",
-    "sample_directions", "sample_lighting",
-]
+_EXPORTS = {
+    **{name: "base" for name in ("MeshData", "Renderer", "View", "make_renderer", "mesh_data")},
+    **{name: "camera" for name in ("Camera", "inplane_rotation", "intrinsics", "look_at", "make_camera",
+                                   "project_points", "rot_z", "sample_cameras", "sample_directions")},
+    "BlenderConfig": "config", "RenderConfig": "config",
+    "contact_sheet": "contact_sheet",
+    **{name: "egl" for name in ("RendererUnavailable", "egl_problem", "require_egl")},
+    **{name: "lighting" for name in ("DEFAULT_LIGHTING", "Lighting", "sample_lighting")},
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'render' has no attribute {name!r}")
+    return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)

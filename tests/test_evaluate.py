@@ -46,14 +46,13 @@ def test_canonical_baseline_is_identity_between_the_canonically_turned_images(pa
                           np.degrees(np.arccos(np.clip((np.trace(label) - 1) / 2, -1, 1))), atol=1e-3)
 
 
-def test_further_models_are_scored_on_the_same_pairs(packed, monkeypatch):
+def test_further_models_are_scored_on_the_same_pairs(packed):
     """evaluate.compare_models: e.g. the `global` ablation beside the main model, same pairs, same table."""
-    monkeypatch.setattr(evaluate, "SHARDS", packed["shards"])
     torch.manual_seed(0)
     models = {"sacpose": SACPose(TINY, TINY_LOSS).eval(),
               "global": SACPose(replace(TINY, regression="global", canonical_inplane=True), TINY_LOSS).eval()}
     params = parse_params({"model": {"image_size": 32}, "evaluate": {"baselines": ["identity", "canonical"]}})
-    report, curves, rows = evaluate.evaluate_split("test", models, params, torch.device("cpu"))
+    report, curves, rows = evaluate.evaluate_split(packed["shards"] / "test", models, params, torch.device("cpu"))
     assert list(report) == ["sacpose", "global", "identity", "canonical"] == list(curves)
     pairs = len(PairDataset(packed["shards"] / "test", 32))
     ids = {m: [r["pair_id"] for r in rows if r["method"] == m] for m in report}

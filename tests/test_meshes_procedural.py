@@ -1,6 +1,5 @@
 """The embedded procedural set: real categories, normalised, asymmetric, deterministic."""
 import subprocess
-import sys
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -9,6 +8,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pipeline import procedural
+from tests.dvc_stages import stage_argv
 from pipeline.meshsets import build_index, load_normalized_mesh
 from pipeline.params import MeshesConfig
 
@@ -97,7 +97,7 @@ def test_unknown_procedural_category_lists_the_available_ones(tmp_path):
 def _run_stage(workdir, repo_root, params_text):
     (workdir / "params.yaml").write_text(params_text)
     env_path = f"{repo_root}"
-    result = subprocess.run([sys.executable, "-m", "pipeline.meshes"], cwd=workdir, capture_output=True, text=True,
+    result = subprocess.run(stage_argv("meshes"), cwd=workdir, capture_output=True, text=True,
                             env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
     assert result.returncode == 0, result.stderr
     return result

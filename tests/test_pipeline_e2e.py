@@ -16,6 +16,8 @@ import pytest
 import trimesh
 import yaml
 
+from tests.dvc_stages import stage_argv
+
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -222,7 +224,7 @@ def _train(workdir: Path, kill_after_epoch: int | None = None) -> subprocess.Com
     import time
 
     import torch
-    command = [sys.executable, "-m", "pipeline.train"]
+    command = stage_argv("train", workdir)  # the train stage as dvc.yaml runs it
     if kill_after_epoch is None:
         return subprocess.run(command, cwd=workdir, env=_env(workdir), capture_output=True, text=True, timeout=600)
     process = subprocess.Popen(command, cwd=workdir, env=_env(workdir), stdout=subprocess.DEVNULL,

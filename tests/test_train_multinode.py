@@ -9,6 +9,7 @@ logs its weights' sha256; they must agree with each other and with the model ran
 from __future__ import annotations
 
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -19,6 +20,7 @@ import yaml
 
 import netns
 from synthetic_views import build_packed
+from tests.dvc_stages import stage_argv
 from tests.tiny import tiny_params_sections
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(netns.loopback_only_problem() is not None,
@@ -34,7 +36,7 @@ ENDPOINT = "127.0.0.1:29400"  # the namespace is private: no other process holds
 def torchrun(node: str) -> str:
     return (f"cd {node} && {sys.executable} -m torch.distributed.run --nnodes 2 --nproc_per_node 1 "
             f"--rdzv-backend c10d --rdzv-endpoint {ENDPOINT} --rdzv-id multinode-test --local-addr 127.0.0.1 "
-            f"-m pipeline.train --params params.yaml > train.log 2>&1")
+            f"{shlex.join(stage_argv('train')[1:])} --params params.yaml > train.log 2>&1")
 
 
 def test_two_nodes_through_c10d_end_with_identical_weights(tmp_path):
