@@ -45,6 +45,7 @@ stages:
       - pipeline/shards.py
       - render
       - sacpose/preprocess.py
+      - sacpose/geometry.py
     params:
       - meshes
     outs:
@@ -72,6 +73,7 @@ stages:
       - pipeline/views_release.py
       - pipeline/shards.py
       - sacpose/preprocess.py
+      - sacpose/geometry.py
     params:
       - render
     outs:
@@ -102,6 +104,7 @@ stages:
       - pipeline/executors.py
       - pipeline/shards.py
       - sacpose/preprocess.py
+      - sacpose/geometry.py
     params:
       - split
     outs:
@@ -126,6 +129,7 @@ stages:
       - pipeline/augment.py
       - pipeline/splits.py
       - sacpose/preprocess.py
+      - sacpose/geometry.py
     params:
       - pack
     outs:
@@ -224,6 +228,8 @@ stages:
       - pipeline/augment.py
       - pipeline/shards.py
       - sacpose/preprocess.py
+      - sacpose/geometry.py
+      - sacpose/drawing.py
     params:
       - evaluate.seed
       - train.log_every_steps

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Callable
 
 from pipeline.config import ParamsError
 from pipeline.params import Params, load_params
@@ -40,6 +42,32 @@ def start_stage(parser: argparse.ArgumentParser, argv=None,
 def add_path(parser: argparse.ArgumentParser, flag: str, help: str) -> None:
     """A required path argument: dvc.yaml's stage command passes it, so each path is declared once."""
     parser.add_argument(flag, type=Path, required=True, help=f"{help} (dvc.yaml names it)")
+
+
+def path_field(help: str) -> Any:
+    """A field of a stage's paths dataclass: one required ``--name`` argument (see :func:`add_paths`)."""
+    return dataclasses.field(metadata={"help": help})
+
+
+def add_paths(parser: argparse.ArgumentParser, paths_cls: type) -> None:
+    """One required argument per field of ``paths_cls`` (``test_shards`` -> ``--test-shards``)."""
+    for f in dataclasses.fields(paths_cls):
+        add_path(parser, "--" + f.name.replace("_", "-"), f.metadata.get("help", f.name))
+
+
+def read_paths(args: argparse.Namespace, paths_cls: type) -> Any:
+    return paths_cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(paths_cls)})
+
+
+def run_stage(description: str, paths_cls: type, sections: tuple[str, ...], run: Callable[[Params, Any], Any],
+              log: logging.Logger, argv=None) -> int:
+    """The whole entry point of a stage whose arguments are its paths: parse, load params, run, time."""
+    parser = stage_parser(description)
+    add_paths(parser, paths_cls)
+    args, params = start_stage(parser, argv, sections)
+    with timed(log, log.name.rpartition(".")[2]):
+        run(params, read_paths(args, paths_cls))
+    return 0
 
 
 @contextmanager

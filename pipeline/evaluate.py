@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from pipeline.cli import add_path, stage_parser, start_stage, timed
+from pipeline.cli import path_field, run_stage
 from pipeline.loader import PairDataset, make_loader
 from pipeline.params import Params
 from pipeline.shards import decode_view
@@ -46,11 +46,11 @@ MODEL_NAME = "sacpose"
 class EvaluatePaths:
     """What the evaluate stage reads and writes (dvc.yaml's command passes each)."""
 
-    shards: Path       # packed splits: test/ and val/
-    model: Path        # the trained model file
-    metrics: Path      # eval.json: the scoreboard
-    predictions: Path  # per-pair predictions (parquet)
-    plots: Path        # folder of the dvc plots JSON and PNGs
+    shards: Path = path_field("packed splits: test/ and val/")
+    model: Path = path_field("the trained model file")
+    metrics: Path = path_field("eval.json to write: the scoreboard")
+    predictions: Path = path_field("per-pair predictions (parquet) to write")
+    plots: Path = path_field("folder for the dvc plots JSON and PNGs")
 
 
 @dataclass
@@ -229,17 +229,7 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = stage_parser(__doc__.splitlines()[0])
-    add_path(parser, "--shards", "packed splits (test/, val/)")
-    add_path(parser, "--model", "trained model file")
-    add_path(parser, "--metrics", "scoreboard JSON to write")
-    add_path(parser, "--predictions", "per-pair predictions parquet to write")
-    add_path(parser, "--plots", "folder for the plots")
-    args, params = start_stage(parser, argv, SECTIONS)
-    paths = EvaluatePaths(args.shards, args.model, args.metrics, args.predictions, args.plots)
-    with timed(log, "evaluate"):
-        run(params, paths)
-    return 0
+    return run_stage(__doc__.splitlines()[0], EvaluatePaths, SECTIONS, run, log, argv)
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ from pipeline import augment as aug
 from pipeline.shards import (binary_column, decode_png, decode_view, open_table, read_manifest,
                              verify_split)
 from pipeline.shards import decode_depth_crop
+from sacpose.geometry import angular_error_deg
 from sacpose.preprocess import canonical_turn_deg, fold_inplane, patch_surface_points, prepare_view
 
 
@@ -329,7 +330,7 @@ def preview(dataset: PairDataset, indices: Sequence[int], epoch: int = 0) -> np.
         tiles += [np.repeat(sample[k][0].numpy()[..., None] * np.uint8(255), 3, axis=2)
                   for k in ("query_mask", "ref_mask")]
         row = np.concatenate([np.pad(t, ((0, 0), (0, 4), (0, 0)), constant_values=255) for t in tiles], axis=1)
-        angle = np.rad2deg(np.arccos(np.clip((float(sample["dR"].trace()) - 1) / 2, -1, 1)))
+        angle = float(angular_error_deg(torch.eye(3), sample["dR"]))
         label = f"#{sample['pair_id']} {sample['object_id']}  |dR| = {angle:.0f} deg"
         bar = np.full((22, row.shape[1], 3), 255, np.uint8)
         cv2.putText(bar, label, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)

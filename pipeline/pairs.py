@@ -13,21 +13,17 @@ coordinates; its geodesic angle is the pair's angle.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from pipeline.augment import Perturbation, draw_perturbation
 from pipeline.params import PackConfig
 from pipeline.splits import stable_int
+from sacpose.geometry import angular_error_deg
 
 
 def relative_rotation(R_query: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     """dR = R_ref @ R_query^T (..., 3, 3)."""
     return R_ref @ np.swapaxes(R_query, -1, -2)
-
-
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle (...) in degrees of rotations (..., 3, 3): arccos(clip((tr R - 1) / 2, -1, 1))."""
-    trace = np.trace(R, axis1=-2, axis2=-1)
-    return np.rad2deg(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def candidate_pairs(R: np.ndarray, mask_area: np.ndarray, max_angle_deg: float,
@@ -38,7 +34,8 @@ def candidate_pairs(R: np.ndarray, mask_area: np.ndarray, max_angle_deg: float,
     """
     if R.ndim != 3 or R.shape[1:] != (3, 3) or len(mask_area) != len(R):
         raise ValueError(f"candidate_pairs: R must be (V, 3, 3) with V mask areas, got {R.shape}, {len(mask_area)}")
-    angles = rotation_angle_deg(relative_rotation(R[:, None], R[None, :]))  # (V, V): [q, r]
+    R_t = torch.from_numpy(np.asarray(R, dtype=np.float64))
+    angles = angular_error_deg(R_t[:, None], R_t[None, :]).numpy()  # (V, V): [q, r], the angle of R_r R_q^T
     usable = np.asarray(mask_area) >= min_mask_px
     ok = (angles < max_angle_deg) & usable[:, None] & usable[None, :] & ~np.eye(len(R), dtype=bool)
     q, r = np.nonzero(ok)  # row-major: sorted by (query, ref)

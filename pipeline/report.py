@@ -26,28 +26,16 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.cli import add_path, stage_parser, start_stage
+from pipeline.cli import path_field, run_stage
 from pipeline.loader import PairDataset, preview
 from pipeline.params import Params
+from sacpose.drawing import draw_axes
 from sacpose.preprocess import fold_inplane
 
 log = logging.getLogger("pipeline.report")
 SECTIONS = ("evaluate", "train")  # the params sections this stage reads (dvc.yaml: its params)
 TILE = 192
 GT_COLOUR, PRED_COLOUR = (40, 90, 255), (30, 200, 60)  # RGB: blue, green
-
-
-def draw_axes(image: np.ndarray, R: np.ndarray, colour, thickness: int = 2) -> None:
-    """Arrows of the world axes as the camera R (world-to-camera, OpenCV) sees them, from the centre."""
-    size = image.shape[0]
-    centre = np.array([size / 2, size / 2])
-    for i, name in enumerate("xyz"):
-        direction = R[:, i]  # world axis i in camera coordinates: x right, y down
-        tip = centre + direction[:2] * size * 0.32
-        cv2.arrowedLine(image, tuple(int(v) for v in centre), tuple(int(v) for v in tip), colour, thickness,
-                        tipLength=0.12, line_type=cv2.LINE_AA)
-        cv2.putText(image, name, tuple(int(v) for v in tip + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1,
-                    cv2.LINE_AA)
 
 
 def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: str) -> np.ndarray:
@@ -59,9 +47,9 @@ def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: st
     tiles = []
     for key in ("query", "ref"):
         tiles.append(np.ascontiguousarray(sample[key].permute(1, 2, 0).numpy()))  # uint8 from the loader
-    draw_axes(tiles[0], R_query, GT_COLOUR, 3)
-    draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2)
-    draw_axes(tiles[1], R_ref, GT_COLOUR, 2)
+    draw_axes(tiles[0], R_query, GT_COLOUR, 3, labels=True)
+    draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2, labels=True)
+    draw_axes(tiles[1], R_ref, GT_COLOUR, 2, labels=True)
     row = np.concatenate([tiles[0], np.full((TILE, 4, 3), 255, np.uint8), tiles[1]], axis=1)
     bar = np.full((20, row.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, caption, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
@@ -155,12 +143,12 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
 class ReportPaths:
     """What the report stage reads and writes (dvc.yaml's command passes each)."""
 
-    metrics: Path      # eval.json (headline numbers)
-    predictions: Path  # per-pair predictions
-    plots: Path        # evaluate's plots folder (curves_test.png)
-    test_shards: Path  # the packed test split
-    live_plots: Path   # dvclive's plots/metrics folder
-    out: Path          # the report folder
+    metrics: Path = path_field("evaluate's eval.json (headline numbers)")
+    predictions: Path = path_field("evaluate's per-pair predictions")
+    plots: Path = path_field("evaluate's plots folder (curves_test.png)")
+    test_shards: Path = path_field("the packed test split")
+    live_plots: Path = path_field("dvclive's plots/metrics folder")
+    out: Path = path_field("the report folder to write")
 
 
 def run(params: Params, paths: ReportPaths) -> Path:
@@ -188,16 +176,7 @@ def run(params: Params, paths: ReportPaths) -> Path:
 
 
 def main(argv=None) -> int:
-    parser = stage_parser(__doc__.splitlines()[0])
-    add_path(parser, "--metrics", "evaluate's scoreboard JSON")
-    add_path(parser, "--predictions", "evaluate's per-pair predictions")
-    add_path(parser, "--plots", "evaluate's plots folder")
-    add_path(parser, "--test-shards", "the packed test split")
-    add_path(parser, "--live-plots", "dvclive's plots/metrics folder")
-    add_path(parser, "--out", "report folder to write")
-    args, params = start_stage(parser, argv, SECTIONS)
-    run(params, ReportPaths(args.metrics, args.predictions, args.plots, args.test_shards, args.live_plots, args.out))
-    return 0
+    return run_stage(__doc__.splitlines()[0], ReportPaths, SECTIONS, run, log, argv)
 
 
 if __name__ == "__main__":

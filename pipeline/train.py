@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from pipeline.cli import add_path, stage_parser, start_stage, timed
+from pipeline.cli import path_field, run_stage
 from pipeline.config import to_mapping
 from pipeline.files import write_atomic
 from pipeline.loader import make_loader
@@ -38,11 +38,11 @@ SECTIONS = ("model", "loss", "train")  # the params sections this stage reads (d
 class TrainPaths:
     """What the train stage reads and writes (dvc.yaml's command passes each)."""
 
-    shards: Path      # packed splits: train/ (and val/)
-    split: Path       # split document: its digest goes into the model file
-    model: Path       # the model file (a DVC output)
-    checkpoint: Path  # resumable checkpoint (deliberately no DVC output)
-    live: Path        # dvclive folder
+    shards: Path = path_field("packed splits: train/ (and val/)")
+    split: Path = path_field("split document: its digest goes into the model file")
+    model: Path = path_field("the model file to write (a DVC output)")
+    checkpoint: Path = path_field("resumable checkpoint (deliberately no DVC output)")
+    live: Path = path_field("dvclive folder")
 
     @property
     def provenance(self) -> Path:
@@ -131,17 +131,7 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
 
 
 def main(argv=None) -> int:
-    parser = stage_parser(__doc__.splitlines()[0])
-    add_path(parser, "--shards", "packed splits (train/, val/)")
-    add_path(parser, "--split", "split document (its digest goes into the model file)")
-    add_path(parser, "--model", "model file to write")
-    add_path(parser, "--checkpoint", "resumable checkpoint")
-    add_path(parser, "--live", "dvclive folder")
-    args, params = start_stage(parser, argv, SECTIONS)
-    paths = TrainPaths(args.shards, args.split, args.model, args.checkpoint, args.live)
-    with timed(log, "train"):
-        run(params, paths)
-    return 0
+    return run_stage(__doc__.splitlines()[0], TrainPaths, SECTIONS, run, log, argv)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .checkpoint import CheckpointError, load_model
+from .drawing import AXIS_COLOURS, draw_axes
 from .geometry import matrix_to_axis_angle, matrix_to_quaternion
 from .model import SACPose
 from .preprocess import CANONICAL_MIN_STRENGTH, canonical_turn_deg, canonical_turn_strength, prepare_view, unfold_turns
@@ -120,12 +121,7 @@ def draw_overlay(query_rgba: np.ndarray, ref_rgba: np.ndarray, dR: np.ndarray, s
     for rgba, R in ((query_rgba, dR.T), (ref_rgba, np.eye(3))):
         image, _ = model_inputs(rgba, size)
         tile = np.ascontiguousarray((image.permute(1, 2, 0).numpy() * 255).astype(np.uint8))
-        centre = np.array([size / 2, size / 2])
-        for axis, colour in zip(R.T, ((255, 60, 60), (60, 220, 60), (80, 120, 255))):
-            tip = centre + axis[:2] * size * 0.3
-            cv2.arrowedLine(tile, tuple(int(v) for v in centre), tuple(int(v) for v in tip), colour, 2,
-                            tipLength=0.15)
-        tiles.append(tile)
+        tiles.append(draw_axes(tile, R, AXIS_COLOURS))
     return np.concatenate(tiles, axis=1)
 
 

@@ -28,8 +28,10 @@ import cv2
 import numpy as np
 import torch
 
+from .geometry import rot_z
+
 __all__ = [
-    "rot_z", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
+    "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
     "crop_transform", "warp", "composite", "to_tensor", "prepare_view", "image_to_float", "mask_to_float", "patch_surface_points",
 ]
 
@@ -91,14 +93,12 @@ def unfold_turns(dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> 
     Folding gives R' = Rz(-t) R per image, so dR' = Rz(-t_ref) dR Rz(t_query) and
     dR = Rz(t_ref) dR' Rz(-t_query).
     """
-    return rot_z(ref_turn_deg) @ np.asarray(dR, dtype=np.float64) @ rot_z(-query_turn_deg)
+    return _rz(ref_turn_deg) @ np.asarray(dR, dtype=np.float64) @ _rz(-query_turn_deg)
 
 
-def rot_z(theta_deg: float) -> np.ndarray:
-    """(3, 3) rotation by ``theta_deg`` about +z: [[c, -s, 0], [s, c, 0], [0, 0, 1]]."""
-    t = np.deg2rad(theta_deg)
-    c, s = np.cos(t), np.sin(t)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def _rz(theta_deg: float) -> np.ndarray:
+    """:func:`sacpose.geometry.rot_z` of ``theta_deg`` degrees as a (3, 3) float64 array."""
+    return rot_z(torch.tensor(np.deg2rad(theta_deg), dtype=torch.float64)).numpy()
 
 
 def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:
@@ -110,7 +110,7 @@ def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"fold_inplane: R must have shape (3, 3), got {R.shape}")
-    return rot_z(-theta_deg) @ R
+    return _rz(-theta_deg) @ R
 
 
 def rotation_about(theta_deg: float, center: tuple[float, float]) -> np.ndarray:
@@ -324,7 +324,7 @@ def patch_surface_points(depth: np.ndarray, offset: tuple[float, float], K: np.n
     y = (v - cy) / fy
     rays = np.stack([(u - cx - skew * y) / fx, y, np.ones_like(u)], axis=-1)  # (G n, G n, 3) K^-1 [u, v, 1]
     camera = rays * z[..., None] + (np.asarray(R) @ np.asarray(cam_pos, dtype=np.float64))  # minus the centre -R c
-    turned = camera @ rot_z(-theta_deg).T  # R' X_world
+    turned = camera @ _rz(-theta_deg).T  # R' X_world
     cells = valid.reshape(grid, n, grid, n).sum(axis=(1, 3)).reshape(-1)  # (G^2,) samples on the object
     sums = (turned * valid[..., None]).reshape(grid, n, grid, n, 3).sum(axis=(1, 3)).reshape(-1, 3)
     points = sums / np.maximum(cells, 1)[:, None]

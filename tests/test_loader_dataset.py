@@ -8,8 +8,6 @@ import torch
 from torch.utils.data import DataLoader
 
 from pipeline.loader import PairDataset, PairSampler, make_loader
-from pipeline.pairs import rotation_angle_deg
-from sacpose.preprocess import rot_z
 from tests.synthetic_views import build_packed, input_views
 
 S = 32
@@ -18,6 +16,13 @@ S = 32
 @pytest.fixture(scope="module")
 def packed(tmp_path_factory):
     return build_packed(tmp_path_factory.mktemp("packed"))
+
+
+def turned_R(R, theta_deg):
+    """R of the image turned counter-clockwise on screen by theta, written out: a camera point
+    (x, y, z) of the turned image is (c x + s y, -s x + c y, z) (image y points down)."""
+    c, s = np.cos(np.deg2rad(theta_deg)), np.sin(np.deg2rad(theta_deg))
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
 
 
 def view_R(dataset, source, index, side):
@@ -50,7 +55,7 @@ def test_eval_dR_folds_the_stored_reference_turn_into_the_view_rotations(packed)
     for index in range(len(dataset)):
         theta = float(dataset.pairs["ref_theta_deg"][index])
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
-        expected = rot_z(-theta) @ R_r @ R_q.T  # reference image turned counter-clockwise by theta
+        expected = turned_R(R_r, theta) @ R_q.T  # reference image turned counter-clockwise by theta
         assert np.allclose(dataset[index]["dR"].numpy(), expected, atol=1e-6)
         turned += abs(theta) > 1
     assert turned > len(dataset) // 2
@@ -76,7 +81,7 @@ def test_training_augmentation_is_fresh_per_epoch_and_reproducible(packed):
     for index in range(8):
         q, r = dataset.perturbations(index, 0)
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
-        expected = rot_z(-r.theta_deg) @ R_r @ (rot_z(-q.theta_deg) @ R_q).T
+        expected = turned_R(R_r, r.theta_deg) @ turned_R(R_q, q.theta_deg).T
         assert np.allclose(dataset[(0, index)]["dR"].numpy(), expected, atol=1e-6)
 
 
@@ -166,7 +171,8 @@ def test_unperturbed_sample_dR_is_the_stored_camera_dR(packed):
         dR = dataset[index]["dR"].double().numpy()
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
         assert np.allclose(dR, R_r @ R_q.T, atol=1e-6)
-        assert np.isclose(rotation_angle_deg(dR), dataset.pairs["angle_deg"][index], atol=1e-3)
+        angle = np.degrees(np.arccos((np.trace(R_r @ R_q.T) - 1) / 2))  # of the rendered cameras
+        assert np.isclose(angle, dataset.pairs["angle_deg"][index], atol=1e-3)
 
 
 def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):

@@ -4,14 +4,20 @@ import json
 import numpy as np
 import pyarrow as pa
 import pytest
+import torch
 
 from pipeline import augment
 from pipeline.pack import check_packed
-from pipeline.pairs import candidate_pairs, relative_rotation, rotation_angle_deg, select_pairs
+from pipeline.pairs import candidate_pairs, relative_rotation, select_pairs
 from pipeline.params import PackConfig
 from pipeline.splits import LeakageError
-from sacpose.preprocess import rot_z
+from render.camera import rot_z as rot_z_rad
+from sacpose.geometry import angular_error_deg
 from tests.synthetic_views import OBJECTS, TEST_CATEGORIES, build_packed, input_views
+
+
+def rot_z(deg):
+    return rot_z_rad(np.deg2rad(deg))
 
 
 def rot_x(deg):
@@ -83,7 +89,7 @@ def test_packed_pairs_obey_bounds_and_store_the_view_rotations(packed):
             dR = np.reshape(p["dR"], (3, 3))
             assert np.allclose(dR, R_r @ R_q.T, atol=1e-12)  # dR = R_ref R_query^T of the render
             assert np.allclose(dR.T @ R_r, R_q, atol=1e-12)  # R_query = dR^T R_ref round trip
-            assert np.isclose(p["angle_deg"], rotation_angle_deg(dR)) and p["angle_deg"] < 90.0
+            assert np.isclose(p["angle_deg"], float(angular_error_deg(torch.eye(3, dtype=torch.float64), torch.from_numpy(dR)))) and p["angle_deg"] < 90.0
             per_object[p["object_id"]] = per_object.get(p["object_id"], 0) + 1
         cap = config.train_pairs_per_object if name == "train" else config.eval_pairs_per_object
         assert max(per_object.values()) <= cap

@@ -17,6 +17,7 @@ import trimesh
 import yaml
 
 from tests.dvc_stages import stage_argv
+from tests.tiny import TINY_SIZES
 
 pytestmark = pytest.mark.slow
 
@@ -27,9 +28,7 @@ TINY = {
     "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
     "split": {"test_categories": ["lamp"], "val_fraction": 0.5},
     "pack": {"train_pairs_per_object": 4, "eval_pairs_per_object": 3, "min_mask_px": 10},
-    "model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
-              "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2, "correspondence_depth": 1,
-              "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
+    "model": TINY_SIZES,  # params.yaml's model at the smallest size
     "train": {"epochs": 2, "batch_size": 4, "max_steps": 3, "warmup_steps": 0, "log_every_steps": 1},
 }
 

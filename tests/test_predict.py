@@ -15,7 +15,7 @@ from render.lighting import sample_lighting
 from sacpose.checkpoint import FORMAT_VERSION, load_model, save_model
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
-from tests.tiny import TINY_LOSS, TINY_MODEL
+from tests.tiny import TINY_LOSS, TINY_MODEL, tiny_params_sections
 
 TINY = TINY_MODEL
 
@@ -37,11 +37,7 @@ def files(tmp_path_factory):
         cv2.imwrite(str(root / f"{name}_rgb.jpg"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(root / f"{name}_mask.png"), view.mask.astype(np.uint8) * 255)
     torch.manual_seed(0)
-    save_model(root / "model.pt", SACPose(TINY, TINY_LOSS),
-               {"model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
-                          "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2,
-                          "correspondence_depth": 1, "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
-                "loss": {}}, code_version="test")
+    save_model(root / "model.pt", SACPose(TINY, TINY_LOSS), tiny_params_sections(), code_version="test")
     return root, cameras[1].R @ cameras[0].R.T
 
 

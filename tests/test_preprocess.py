@@ -1,12 +1,15 @@
 """sacpose.preprocess: in-plane turn folded into R, square crop, resize and pad, background."""
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from sacpose.preprocess import (canonical_turn_deg, composite, crop_transform, fold_inplane, mask_outline,
-                                prepare_view, rot_z, unfold_turns,
+                                prepare_view, unfold_turns,
                                 rotation_about, warp, image_to_float, mask_to_float)
+from render.camera import inplane_rotation
 from tests.synthetic_views import intrinsics, look_at
 
 N = 96
@@ -50,12 +53,12 @@ def test_inplane_turn_of_image_is_folded_into_R(camera, theta):
     X = np.array([0.25, -0.1, 0.3])
     u = project(K, R, t, X)
     turned = warp(blob(N, u), rotation_about(theta, (N / 2, N / 2)), N)
-    R_turned, t_turned = fold_inplane(R, theta), rot_z(-theta) @ t
+    R_turned, t_turned = fold_inplane(R, theta), inplane_rotation(theta) @ t
     expected = project(K, R_turned, t_turned, X)
     assert np.linalg.norm(centroid(turned) - expected) < 0.05
     assert np.allclose(R_turned @ R_turned.T, np.eye(3)) and np.isclose(np.linalg.det(R_turned), 1)
     if abs(theta) != 180:  # the other sign is far off (at 180 deg both signs agree)
-        wrong = project(K, rot_z(theta) @ R, rot_z(theta) @ t, X)
+        wrong = project(K, inplane_rotation(-theta) @ R, inplane_rotation(-theta) @ t, X)
         assert np.linalg.norm(centroid(turned) - wrong) > 5
 
 
@@ -73,7 +76,7 @@ def test_turned_crop_puts_marker_where_the_folded_label_projects(camera):
     theta = 65.0
     image, mask, transform = prepare_view(rgba, 64, theta_deg=theta)
     turn = rotation_about(theta, (N / 2, N / 2))
-    label = project(K, fold_inplane(R, theta), rot_z(-theta) @ t, X)  # turned image coords from the label
+    label = project(K, fold_inplane(R, theta), inplane_rotation(theta) @ t, X)  # turned image coords from the label
     expected = (transform @ np.linalg.inv(turn) @ [*label, 1])[:2]  # the crop part of the transform
     found = centroid(image[1].numpy() * (image[1].numpy() > 0.2))
     assert np.linalg.norm(found - expected) < 0.3
@@ -159,17 +162,17 @@ def test_uint8_view_is_the_float_view_before_scaling():
 
 
 def test_model_gives_the_same_rotation_for_uint8_and_float_images():
-    from sacpose.config import ModelConfig
     from sacpose.model import SACPose
+    from tests.tiny import TINY_LOSS, TINY_MODEL
 
     torch.manual_seed(0)
-    model = SACPose(ModelConfig(image_size=32, patch_size=16, embed_dim=32, depth=1, num_heads=2,
-                                interaction_depth=1, keypoint_depth=1, correspondence_depth=1, n_kpt=4)).eval()
+    model = SACPose(replace(TINY_MODEL, n_kpt=4), TINY_LOSS).eval()
     query8 = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
     ref8 = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
     dR8 = model.predict_rotation(query8, ref8)
     dR = model.predict_rotation(query8.float() / 255, ref8.float() / 255)
-    assert torch.allclose(dR8, dR, atol=1e-6)
+    # x * (1/255) and x / 255 differ in the last bit; through the network that is ~1e-6, seed-dependent
+    assert torch.allclose(dR8, dR, atol=1e-5)
 
 
 def lit_object(size=96, angle_deg=25.0):
@@ -234,12 +237,10 @@ def test_canonical_turn_strength_tells_shading_from_flat_colour(caplog):
 
     import torch
     from sacpose import SACPose
-    from sacpose.config import ModelConfig
     from sacpose.predict import predict
+    from tests.tiny import TINY_LOSS, TINY_MODEL
     torch.manual_seed(0)
-    model = SACPose(ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1,
-                                interaction_heads=2, keypoints="dense", keypoint_heads=2, correspondence_depth=1,
-                                correspondence_heads=2, decoder_dim=16, canonical_inplane=True)).eval()
+    model = SACPose(replace(TINY_MODEL, keypoints="dense", canonical_inplane=True), TINY_LOSS).eval()
     with caplog.at_level(logging.WARNING, logger="sacpose.predict"):
         predict(model, shaded, shaded)
         assert "canonical-turn strength" not in caplog.text

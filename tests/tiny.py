@@ -11,10 +11,12 @@ from dataclasses import replace
 from pipeline.config import to_mapping
 from sacpose.config import LossConfig, ModelConfig
 
-TINY_MODEL = ModelConfig(
-    image_size=32, patch_embed="linear", canonical_inplane=False, embed_dim=32, depth=1, num_heads=2,
-    interaction_depth=1, interaction_heads=2, keypoints="learned", n_kpt=8, keypoint_depth=1, keypoint_heads=2,
-    correspondence_depth=1, correspondence_heads=2, decoder_dim=16, points="ray", keypoint_encoder=True)
+# The sizes: what the pipeline tests put over params.yaml's model (its structure at the smallest size).
+TINY_SIZES = dict(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
+                  n_kpt=8, keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2,
+                  decoder_dim=16)
+TINY_MODEL = ModelConfig(**TINY_SIZES, patch_embed="linear", canonical_inplane=False, keypoints="learned",
+                         points="ray", keypoint_encoder=True)
 TINY_LOSS = LossConfig(geometry_weight=0.0, match_weight=0.0)
 
 
