@@ -99,7 +99,7 @@ class CropFolderPairs(Timed, PairDataset):
         super().__init__(*args, **kwargs)
         self.folder = folder
 
-    def view_png(self, view):
+    def view_bytes(self, view):
         object_id, number = self.view_key[view]
         with open(self.folder / object_id / f"{number:03d}.png", "rb") as handle:
             return np.frombuffer(handle.read(), np.uint8)
@@ -127,7 +127,7 @@ def write_folders(dataset: PairDataset, source: ViewSource, work: Path) -> dict[
                 (render_dir / object_id / f"{record['view']:03d}_rgb.png").write_bytes(record["rgb_png"])
                 (render_dir / object_id / f"{record['view']:03d}_mask.png").write_bytes(record["mask_png"])
     for view, (object_id, number) in enumerate(dataset.view_key):
-        (crop_dir / object_id / f"{number:03d}.png").write_bytes(dataset.view_png(view).tobytes())
+        (crop_dir / object_id / f"{number:03d}.png").write_bytes(dataset.view_bytes(view).tobytes())
     return {"png_folder_render": render_dir, "png_folder_crops": crop_dir}
 
 
@@ -190,7 +190,7 @@ def breakdown(dataset: PairDataset, samples: int, batch_size: int, render_datase
         t = tick("draw perturbations", t)
         for side, p in zip(("query", "ref"), perturbations):
             view = int(dataset.pairs[side][index])
-            data = dataset.view_png(view)
+            data = dataset.view_bytes(view)
             t = tick("read bytes (mmap slice)", t)
             rgba = decode_view(data)
             t = tick("decode (RGBA crop, pack.image_codec)", t)

@@ -82,7 +82,7 @@ def sift_view(dataset: PairDataset, view: int, theta_deg: float):
     turn; since the turn is folded into R (R' = Rz R), the crop's intrinsics are
     T @ K @ Rz^T, which is again a pinhole K (scale and shift only).
     """
-    rgba = decode_view(dataset.view_png(view))
+    rgba = decode_view(dataset.view_bytes(view))
     size = int(dataset.view_size[view])
     image, mask, transform = prepare_view(rgba, SIFT_SIZE, size, theta_deg, None,
                                           (dataset.view_x0[view], dataset.view_y0[view]))

@@ -109,8 +109,9 @@ class PairDataset(Dataset):
             self._mapped, self._pid = {"columns": columns, "backgrounds": images}, os.getpid()
         return self._mapped
 
-    def view_png(self, view: int) -> np.ndarray:
-        """The stored PNG bytes of global view ``view`` (a uint8 view into the mapping)."""
+    def view_bytes(self, view: int) -> np.ndarray:
+        """The stored, encoded crop of global view ``view``: an LZ4 frame of raw RGBA or a PNG, as
+        ``pack.image_codec`` wrote it (a uint8 view into the mapping; ``shards.decode_view`` reads both)."""
         offsets, data = self._process_state()["columns"][self.view_shard[view]][:2]
         row = self.view_row[view]
         return data[offsets[row]:offsets[row + 1]]
@@ -142,7 +143,7 @@ class PairDataset(Dataset):
 
     def canonical_turn(self, view: int) -> float:
         """The turn (deg, counter-clockwise) that puts the stored view in its canonical in-plane pose."""
-        return canonical_turn_deg(decode_view(self.view_png(view)))
+        return canonical_turn_deg(decode_view(self.view_bytes(view)))
 
     def canonical_turns(self, index: int, epoch: int | None = None) -> tuple[float, float]:
         """(query, reference) turn beyond the pair's perturbation that ``canonical=True`` applies.
@@ -156,7 +157,7 @@ class PairDataset(Dataset):
 
     def _image(self, view: int, perturbation: aug.Perturbation
                ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float, tuple | None]:
-        rgba = decode_view(self.view_png(view))
+        rgba = decode_view(self.view_bytes(view))
         turn, extra = perturbation.theta_deg, 0.0
         if self.canonical:  # the perturbed image, then its canonical turn: in all, the stored view's
             turn = canonical_turn_deg(rgba)

@@ -58,9 +58,9 @@ CANONICAL_MIN_STRENGTH = 0.02  # below: the shading barely says which side is br
 def canonical_turn_strength(rgba: np.ndarray) -> float:
     """How clearly the shading fixes the canonical turn: centroid offset / the mask's RMS radius.
 
-    On the default renders (light from above) the median is about 0.05 and 14 % of the test views
-    fall below CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a
-    flat-coloured photo, falls below it too, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
+    Renders lit from one side (the default: light from above) score well above
+    CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a flat-coloured photo,
+    falls below it, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
     """
     du, dv, radius = _intensity_offset(rgba, "canonical_turn_strength")
     return float(np.hypot(du, dv) / radius) if radius > 0 else 0.0
@@ -74,10 +74,9 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     uint8, luminance = mean of RGB over the mask (alpha >= 128). The vector between the two
     centroids turns with the image, so for any turn theta ``theta + canonical_turn_deg(turned)
     == canonical_turn_deg(rgba)`` (mod 360): an in-plane turn of the input is undone, and what
-    is left of the relative in-plane rotation is what the two views' shading disagrees on. On
-    the default set it beats the mask's principal axis resolved by its third moment (test
-    mAE 70.7 vs 91.9 deg as identity in the turned frames; flip right 87 % vs 66 %), because
-    light from above makes the same side bright in both views. Empty or flat object: 0.
+    is left of the relative in-plane rotation is what the two views' shading disagrees on. It
+    relies on light from one side making the same side bright in both views (the ``canonical``
+    baseline of ``pipeline.evaluate`` measures what it recovers). Empty or flat object: 0.
     """
     du, dv, _ = _intensity_offset(rgba, "canonical_turn_deg")
     if du * du + dv * dv < 1e-12:

@@ -198,7 +198,7 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
                            atol=1e-6)
         # the image is the stored view turned by the same total angle the label folds in
         view = int(canonical.pairs["ref"][index])
-        stored = decode_view(canonical.view_png(view))
+        stored = decode_view(canonical.view_bytes(view))
         turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), canonical_turn_deg(stored),
                                     make_background(p_ref.bg_kind, p_ref.bg_seed, 64),
                                     (canonical.view_x0[view], canonical.view_y0[view]),

@@ -204,6 +204,6 @@ def test_png_codec_packs_the_same_pixels(packed, tmp_path):
     """pack.image_codec changes the bytes, never the samples."""
     png = build_packed(tmp_path / "png", PackConfig(train_pairs_per_object=10, eval_pairs_per_object=8, image_codec="png"))
     lz4, other = PairDataset(packed["shards"] / "test", 32), PairDataset(png["shards"] / "test", 32)
-    assert lz4.view_png(0)[:4].tobytes() == b"RGBA" and other.view_png(0)[:4].tobytes() == b"\x89PNG"
+    assert lz4.view_bytes(0)[:4].tobytes() == b"RGBA" and other.view_bytes(0)[:4].tobytes() == b"\x89PNG"
     for index in range(4):
         assert torch.equal(lz4[index]["ref"], other[index]["ref"]) and torch.equal(lz4[index]["dR"], other[index]["dR"])
