@@ -14,6 +14,7 @@ vars:
       checkpoint: models/checkpoints/last.pt
       live: dvclive
       eval: metrics/eval.json
+      eval_breakdown: metrics/eval_breakdown.json
       predictions: metrics/predictions.parquet
       plots: metrics/plots
       reports: reports
@@ -172,7 +173,7 @@ stages:
   evaluate:
     cmd: >-
       python -m pipeline.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
-      --predictions ${paths.predictions} --plots ${paths.plots}
+      --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
     deps:
       - ${paths.model}
       - ${paths.shards}/test
@@ -196,8 +197,11 @@ stages:
       - train.device
     # cache: false outputs other than metrics and plots keep DVC from saving a stage to the run
     # cache, so metrics/plots (committed to git) is declared a plot and reports/ is cached.
+    # metrics: the headline numbers only, so `dvc metrics show` reads at a glance; the per-category
+    # and per-angle-bin numbers are a plain output beside the predictions.
     outs:
       - ${paths.predictions}
+      - ${paths.eval_breakdown}
     metrics:
       - ${paths.eval}:
           cache: false

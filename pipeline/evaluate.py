@@ -1,13 +1,17 @@
 """Stage ``evaluate``: the unseen-category scoreboard, model beside baselines on the same pairs.
 
     python -m pipeline.evaluate [--params params.yaml] --shards data/shards --model models/sacpose.pt \
-        --metrics metrics/eval.json --predictions metrics/predictions.parquet --plots metrics/plots
+        --metrics metrics/eval.json --breakdown metrics/eval_breakdown.json \
+        --predictions metrics/predictions.parquet --plots metrics/plots
 
 (dvc.yaml's command names every path.) For ``test`` (unseen categories) and ``val`` (seen
-categories): mAE, median, Acc@15 and Acc@30, overall, per category and per ground-truth
-angle bin, for the model and every baseline in ``evaluate.baselines``, in ``--metrics``;
-per-pair predictions in ``--predictions``; accuracy-vs-threshold and error-vs-angle plots
-under ``--plots`` (JSON for ``dvc plots``, PNG for the README).
+categories), for the model and every baseline in ``evaluate.baselines``: the headline numbers
+(pairs, mAE, median, Acc@15, Acc@30) in ``--metrics`` (``{split: {method: summary}}``, what
+``dvc metrics show`` prints; a further benchmark adds a section beside test and val); the
+same per category and per ground-truth angle bin, and the pairs a baseline could not solve,
+in ``--breakdown`` (same layout, not a DVC metric); per-pair predictions in ``--predictions``;
+accuracy-vs-threshold and error-vs-angle plots under ``--plots`` (JSON for ``dvc plots``, PNG
+for the README).
 """
 from __future__ import annotations
 
@@ -48,7 +52,8 @@ class EvaluatePaths:
 
     shards: Path = path_field("packed splits: test/ and val/")
     model: Path = path_field("the trained model file")
-    metrics: Path = path_field("eval.json to write: the scoreboard")
+    metrics: Path = path_field("eval.json to write: the headline numbers (the DVC metrics)")
+    breakdown: Path = path_field("per-category and per-angle-bin numbers to write (not a DVC metric)")
     predictions: Path = path_field("per-pair predictions (parquet) to write")
     plots: Path = path_field("folder for the dvc plots JSON and PNGs")
 
@@ -146,14 +151,14 @@ def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, 
         methods["sift"] = run_sift(dataset, params.evaluate.seed)
     thresholds = params.evaluate.thresholds_deg
     categories = dataset.pairs["category"]
-    report, curves, rows = {}, {}, []
+    report, breakdown, curves, rows = {}, {}, {}, []
     for method, result in methods.items():
         log.info("%s %s: %d pairs in %.1f s", name, method, len(dR_gt), result.seconds)  # timing: log, not metrics
         errors = score(dR_gt, result.dR)
-        report[method] = {**summarise_errors(errors, thresholds),
-                          "per_category": per_group(errors, categories, thresholds),
-                          "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
-                          "fallback_pairs": result.fallbacks}
+        report[method] = summarise_errors(errors, thresholds)
+        breakdown[method] = {"per_category": per_group(errors, categories, thresholds),
+                             "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
+                             "fallback_pairs": result.fallbacks}
         curves[method] = (accuracy_curve(errors), per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg))
         for i in range(len(dataset)):
             rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
@@ -161,7 +166,7 @@ def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, 
                          "dR_gt": dR_gt[i].reshape(-1).tolist(), "dR_pred": np.asarray(result.dR[i]).reshape(-1).tolist(),
                          "gt_angle_deg": float(gt_angle[i]), "error_deg": float(errors[i]),
                          "confidence": None if result.confidence is None else float(result.confidence[i])})
-    return report, curves, rows
+    return report, breakdown, curves, rows
 
 
 def write_plots(split: str, curves: dict, out_dir: Path, bin_deg: float) -> None:
@@ -209,21 +214,23 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
             log.info("model %s: %s (split %s)", name, path, str(checkpoint.get("split_digest", "?"))[:12])
         else:
             log.warning("%s not found: %s is not scored", path, name)
-    report, rows = {}, []
+    report, breakdown, rows = {}, {}, []
     for split in ("test", "val"):
         if not (paths.shards / split / "manifest.json").is_file():
             log.warning("no %s split packed; skipped", split)
             continue
-        report[split], curves, split_rows = evaluate_split(paths.shards / split, models, params, device)
+        report[split], breakdown[split], curves, split_rows = evaluate_split(paths.shards / split, models, params,
+                                                                             device)
         rows += split_rows
         write_plots(split, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
                      summary["acc15"] or 0.0, summary["acc30"] or 0.0)
-    for path in (paths.metrics, paths.predictions):
+    for path in (paths.metrics, paths.breakdown, paths.predictions):
         path.parent.mkdir(parents=True, exist_ok=True)
     paths.metrics.write_text(json.dumps(report, indent=1, sort_keys=False))
+    paths.breakdown.write_text(json.dumps(breakdown, indent=1, sort_keys=False))
     pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), paths.predictions)
     return report
 

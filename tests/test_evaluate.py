@@ -52,7 +52,7 @@ def test_further_models_are_scored_on_the_same_pairs(packed):
     models = {"sacpose": SACPose(TINY, TINY_LOSS).eval(),
               "global": SACPose(replace(TINY, regression="global", canonical_inplane=True), TINY_LOSS).eval()}
     params = parse_params({"model": {"image_size": 32}, "evaluate": {"baselines": ["identity", "canonical"]}})
-    report, curves, rows = evaluate.evaluate_split(packed["shards"] / "test", models, params, torch.device("cpu"))
+    report, breakdown, curves, rows = evaluate.evaluate_split(packed["shards"] / "test", models, params, torch.device("cpu"))
     assert list(report) == ["sacpose", "global", "identity", "canonical"] == list(curves)
     pairs = len(PairDataset(packed["shards"] / "test", 32))
     ids = {m: [r["pair_id"] for r in rows if r["method"] == m] for m in report}
@@ -80,3 +80,26 @@ def test_error_vs_angle_points_sit_at_bin_centres(tmp_path, bin_deg):
     centres = [row["gt_angle_deg"] for row in json.loads((tmp_path / "error_vs_angle_test.json").read_text())]
     edges = np.floor(gt / bin_deg) * bin_deg
     assert centres == sorted(set((edges + bin_deg / 2).tolist()))
+
+
+def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_it(packed, tmp_path):
+    """dvc metrics show reads eval.json: per split and method only pairs, mAE, median, Acc@k."""
+    import json
+
+    from sacpose.checkpoint import save_model
+    from tests.tiny import tiny_params_sections
+    torch.manual_seed(0)
+    save_model(tmp_path / "model.pt", SACPose(TINY, TINY_LOSS).eval(), tiny_params_sections())
+    params = parse_params({"evaluate": {"baselines": ["identity"]}})
+    paths = evaluate.EvaluatePaths(packed["shards"], tmp_path / "model.pt", tmp_path / "eval.json",
+                                   tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots")
+    evaluate.run(params, paths)
+    report, breakdown = json.loads(paths.metrics.read_text()), json.loads(paths.breakdown.read_text())
+    assert set(report) == set(breakdown) == {"test", "val"}
+    for split in report:
+        assert list(report[split]) == list(breakdown[split]) == ["sacpose", "identity"]
+        for method, summary in report[split].items():
+            assert list(summary) == ["pairs", "mae_deg", "median_deg", "acc15", "acc30"]
+            assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs"}
+            per_category = breakdown[split][method]["per_category"]
+            assert sum(c["pairs"] for c in per_category.values()) == summary["pairs"]

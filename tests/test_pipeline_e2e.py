@@ -93,11 +93,13 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
     workdir, output = tiny_repo
     assert ran_stages(output) == STAGES
     report = json.loads((workdir / "metrics" / "eval.json").read_text())
-    assert set(report) == {"test", "val"}
+    breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
+    assert set(report) == {"test", "val"} == set(breakdown)
     for method in ("sacpose", "identity", "canonical", "sift"):
         summary = report["test"][method]
         assert summary["pairs"] > 0 and 0 <= summary["mae_deg"] <= 180
-        assert list(summary["per_category"]) == ["lamp"]  # only the unseen category is tested
+        assert set(summary) == {"pairs", "mae_deg", "median_deg", "acc15", "acc30"}  # headline numbers only
+        assert list(breakdown["test"][method]["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
 
     assert "sacpose" in dvc(workdir, "metrics", "show")
