@@ -117,7 +117,7 @@ train:
   step_gamma: 0.1
   grad_clip: 1.0  # max gradient norm; 0 = off
   workers: 0  # DataLoader workers; on 2 CPU cores the model, not decoding, is the cost
-  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR (no effect with model.canonical_inplane: the canonical turn replaces it)
+  augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR (with model.canonical_inplane the canonical turn, measured on the turned image, undoes it up to resampling)
   augment_background_p: 0.5  # per image: random background behind the mask
   device: auto
   amp: false  # bfloat16 autocast on CUDA

@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.cli import path_field, run_stage
-from pipeline.loader import PairDataset, make_loader
+from pipeline.loader import CANONICAL, PairDataset, make_loader
 from pipeline.params import Params
 from pipeline.shards import decode_view
 from sacpose.baselines import SiftBaseline
@@ -37,7 +37,7 @@ from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
 from sacpose.checkpoint import load_model
 from sacpose.model import SACPose
-from sacpose.preprocess import fold_inplane, prepare_view, unfold_turns
+from sacpose.preprocess import fold_inplane, prepare_view
 from sacpose.training import resolve_device, rotation_errors
 
 log = logging.getLogger("pipeline.evaluate")
@@ -118,15 +118,15 @@ def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.dev
     position = {int(pid): i for i, pid in enumerate(loader.dataset.pairs["pair_id"])}
     order = np.argsort([position[int(pid)] for pid in result["pair_id"]], kind="stable")
     dR = result["dR_pred"][order]
-    if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the stored ones
-        dR = np.stack([unfold_turns(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
+    if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the images as given
+        dR = np.stack([CANONICAL.unfold(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
     return MethodResult(dR, confidence=result["confidence"][order], seconds=time.perf_counter() - start)
 
 
 def run_canonical(dataset: PairDataset) -> MethodResult:
     """Identity between the canonically turned images: what the in-plane canonical pose alone recovers."""
     start = time.perf_counter()
-    dR = np.stack([unfold_turns(np.eye(3), *dataset.canonical_turns(i)) for i in range(len(dataset))])
+    dR = np.stack([CANONICAL.unfold(np.eye(3), *dataset.canonical_turns(i)) for i in range(len(dataset))])
     return MethodResult(dR, seconds=time.perf_counter() - start)
 
 

@@ -16,8 +16,10 @@ device; the model converts on its device (``sacpose.preprocess.image_to_float``)
     pair_id (int), object_id (str), category (str)
 
 ``canonical=True`` (``model.canonical_inplane``) turns each image on to its canonical
-in-plane pose (``sacpose.preprocess.canonical_turn_deg``) and folds that turn into dR too;
-``sacpose.preprocess.unfold_turns`` maps a prediction back to the unturned images.
+in-plane pose with ``sacpose.preprocess.CanonicalTurn``, the transform ``sacpose.predict``
+applies: the turn is measured on the image as given (the stored view turned by its
+perturbation, as a rolled camera would have recorded it), and folded into dR too;
+``CanonicalTurn.unfold`` maps a prediction back to the images as given.
 
 Each image: decode the stored RGBA crop, turn it in-plane about the principal point, crop
 the square box around the (turned) mask, resize to S keeping the aspect and pad, paste the
@@ -52,7 +54,10 @@ from pipeline.shards import (binary_column, decode_png, decode_view, open_table,
                              verify_split)
 from pipeline.shards import decode_depth_crop
 from sacpose.geometry import angular_error_deg
-from sacpose.preprocess import canonical_turn_deg, fold_inplane, patch_surface_points, prepare_view
+from sacpose.preprocess import CanonicalTurn, fold_inplane, patch_surface_points, prepare_view, turn_image
+
+
+CANONICAL = CanonicalTurn()  # the transform of model.canonical_inplane, as sacpose.predict applies it
 
 
 class PairDataset(Dataset):
@@ -141,27 +146,29 @@ class PairDataset(Dataset):
         return tuple(aug.Perturbation(float(p[f"{side}_theta_deg"][index]), int(p[f"{side}_bg"][index]),
                                       int(p[f"{side}_bg_seed"][index])) for side in ("query", "ref"))
 
-    def canonical_turn(self, view: int) -> float:
-        """The turn (deg, counter-clockwise) that puts the stored view in its canonical in-plane pose."""
-        return canonical_turn_deg(decode_view(self.view_bytes(view)))
+    def given_image(self, view: int, theta_deg: float, rgba: np.ndarray | None = None) -> np.ndarray:
+        """(h, w, 4) RGBA of global view ``view`` as the model's input is given it: the stored crop
+        turned by its perturbation's ``theta_deg`` about the principal point (0: the stored crop)."""
+        rgba = decode_view(self.view_bytes(view)) if rgba is None else rgba
+        if theta_deg == 0.0:
+            return rgba
+        centre = np.asarray(self.view_principal[view]) - (self.view_x0[view], self.view_y0[view])
+        return turn_image(rgba, theta_deg, tuple(centre))
 
     def canonical_turns(self, index: int, epoch: int | None = None) -> tuple[float, float]:
-        """(query, reference) turn beyond the pair's perturbation that ``canonical=True`` applies.
-
-        The canonical turn of the perturbed image: canonical pose of the stored view minus the
-        perturbation's turn (moments turn with the image, so this needs no resampling).
-        """
+        """(query, reference) turn beyond the pair's perturbation that ``canonical=True`` applies:
+        :class:`CanonicalTurn` measured on each image as given (:meth:`given_image`)."""
         perturbations = self.perturbations(index, epoch)
         views = (int(self.pairs["query"][index]), int(self.pairs["ref"][index]))
-        return tuple(_wrap_deg(self.canonical_turn(v) - p.theta_deg) for v, p in zip(views, perturbations))
+        return tuple(CANONICAL.turn_deg(self.given_image(v, p.theta_deg)) for v, p in zip(views, perturbations))
 
     def _image(self, view: int, perturbation: aug.Perturbation
                ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float, tuple | None]:
         rgba = decode_view(self.view_bytes(view))
         turn, extra = perturbation.theta_deg, 0.0
-        if self.canonical:  # the perturbed image, then its canonical turn: in all, the stored view's
-            turn = canonical_turn_deg(rgba)
-            extra = _wrap_deg(turn - perturbation.theta_deg)
+        if self.canonical:  # the canonical turn of the image as given, on top of its perturbation
+            extra = CANONICAL.turn_deg(self.given_image(view, perturbation.theta_deg, rgba))
+            turn = perturbation.theta_deg + extra  # one resampling of the stored view by both turns
         background = aug.make_background(perturbation.bg_kind, perturbation.bg_seed, self.image_size,
                                          self._process_state()["backgrounds"])
         outline = self.view_outline[self.view_outline_start[view]:self.view_outline_start[view + 1]]
@@ -196,10 +203,6 @@ class PairDataset(Dataset):
                 "query_canonical_deg": query_turn, "ref_canonical_deg": ref_turn,
                 "pair_id": int(self.pairs["pair_id"][index]),
                 "object_id": self.pairs["object_id"][index], "category": self.pairs["category"][index]}
-
-
-def _wrap_deg(angle: float) -> float:
-    return float((angle + 180.0) % 360.0 - 180.0)
 
 
 PAIR_COLUMNS = ("pair_id", "object_id", "category", "query", "ref", "query_view", "ref_view", "angle_deg",

@@ -27,7 +27,7 @@ from .checkpoint import CheckpointError, load_model
 from .drawing import AXIS_COLOURS, draw_axes
 from .geometry import matrix_to_axis_angle, matrix_to_quaternion
 from .model import SACPose
-from .preprocess import CANONICAL_MIN_STRENGTH, canonical_turn_deg, canonical_turn_strength, prepare_view, unfold_turns
+from .preprocess import CANONICAL_MIN_STRENGTH, CanonicalTurn, canonical_turn_strength, prepare_view
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,8 @@ def model_inputs(rgba: np.ndarray, size: int, turn_deg: float = 0.0) -> tuple[to
 def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Prediction:
     """dR between the two images as given; a model with canonical_inplane sees them canonically turned."""
     size = model.cfg.image_size
-    turns = [canonical_turn_deg(rgba) if model.cfg.canonical_inplane else 0.0 for rgba in (query_rgba, ref_rgba)]
+    canonical = CanonicalTurn(model.cfg.canonical_inplane)  # the transform the loader applies in training
+    turns = [canonical.turn_deg(rgba) for rgba in (query_rgba, ref_rgba)]
     if model.cfg.canonical_inplane:
         for name, rgba in (("query", query_rgba), ("reference", ref_rgba)):
             strength = canonical_turn_strength(rgba)
@@ -110,7 +111,7 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
     ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model(query[None], ref[None], symmetric=False, reconstruct=False)
     confidence = out.get("confidence")
-    return Prediction(unfold_turns(out["dR"][0].double().numpy(), *turns),
+    return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns),
                       float(confidence.mean()) if confidence is not None else float("nan"))
 
 

@@ -24,6 +24,8 @@ Nothing here imports ``pipeline`` or ``render``.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
@@ -31,7 +33,7 @@ import torch
 from .geometry import rot_z
 
 __all__ = [
-    "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
+    "CanonicalTurn", "turn_image", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
     "crop_transform", "warp", "composite", "to_tensor", "prepare_view", "image_to_float", "mask_to_float", "patch_surface_points",
 ]
 
@@ -86,6 +88,28 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     return float((theta + 180.0) % 360.0 - 180.0)
 
 
+@dataclass(frozen=True)
+class CanonicalTurn:
+    """``model.canonical_inplane`` as one transform, the same for training, evaluation and predict.
+
+    Each input image is measured as it is given (:func:`canonical_turn_deg` of the image the
+    model would be handed, not of some other frame of it), turned by that much before the
+    model sees it (its R folds the turn: :func:`fold_inplane`), and the model's dR between the
+    turned images is unfolded back to the images as given (:func:`unfold_turns`).
+    ``enabled=False`` (a model without the canonical turn): no turn, dR unchanged.
+    """
+
+    enabled: bool = True
+
+    def turn_deg(self, rgba: np.ndarray) -> float:
+        """The counter-clockwise turn (deg) this transform gives the image ``rgba`` (H, W, 4) uint8."""
+        return canonical_turn_deg(rgba) if self.enabled else 0.0
+
+    def unfold(self, dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> np.ndarray:
+        """dR (3, 3) between the turned images -> dR between the images as given."""
+        return unfold_turns(dR, query_turn_deg, ref_turn_deg)
+
+
 def unfold_turns(dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> np.ndarray:
     """dR between turned images -> dR between the images before the turns (inverse of folding both).
 
@@ -124,6 +148,21 @@ def rotation_about(theta_deg: float, center: tuple[float, float]) -> np.ndarray:
     return np.array([[c, s, (1 - c) * cx - s * cy],
                      [-s, c, s * cx + (1 - c) * cy],
                      [0.0, 0.0, 1.0]])
+
+
+def turn_image(image: np.ndarray, theta_deg: float, centre: tuple[float, float]) -> np.ndarray:
+    """``image`` (H, W[, C]) uint8 turned counter-clockwise on screen by ``theta_deg`` about ``centre``.
+
+    On a square canvas that holds all of the turned image (placed anywhere: only its content
+    matters to :func:`canonical_turn_deg`): what a camera rolled by theta would have recorded,
+    resampled once (bilinear), as :func:`warp` resamples.
+    """
+    h, w = image.shape[:2]
+    turn = rotation_about(theta_deg, centre)
+    corners = np.array([[0.0, 0.0, 1.0], [w, 0.0, 1.0], [0.0, h, 1.0], [w, h, 1.0]]) @ turn.T  # (4, 3)
+    lo, hi = np.floor(corners[:, :2].min(axis=0)), np.ceil(corners[:, :2].max(axis=0))
+    shift = np.array([[1.0, 0.0, -lo[0]], [0.0, 1.0, -lo[1]], [0.0, 0.0, 1.0]])
+    return warp(image, shift @ turn, int((hi - lo).max()))
 
 
 # --- the square box around the mask -------------------------------------------------------------

@@ -177,6 +177,8 @@ def test_unperturbed_sample_dR_is_the_stored_camera_dR(packed):
 
 def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
     """canonical=True: each image is turned on to its canonical pose and dR follows the turned cameras."""
+    import cv2
+
     from pipeline.augment import make_background
     from pipeline.shards import decode_view
     from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view, unfold_turns
@@ -199,9 +201,54 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
         # the image is the stored view turned by the same total angle the label folds in
         view = int(canonical.pairs["ref"][index])
         stored = decode_view(canonical.view_bytes(view))
-        turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), canonical_turn_deg(stored),
+        turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), p_ref.theta_deg + turns[1],
                                     make_background(p_ref.bg_kind, p_ref.bg_seed, 64),
                                     (canonical.view_x0[view], canonical.view_y0[view]),
                                     tuple(canonical.view_principal[view]), uint8=True)
         assert torch.equal(turned, sample["ref"])
-        assert abs((canonical_turn_deg(stored) - p_ref.theta_deg - turns[1] + 180) % 360 - 180) < 1e-6
+        # and the canonical turn is measured on the image as given (as predict measures its input):
+        # the full render rolled by the perturbation, built here with OpenCV on a padded canvas
+        side, pad = int(canonical.view_size[view]), int(canonical.view_size[view])
+        full = np.zeros((side + 2 * pad, side + 2 * pad, 4), np.uint8)
+        x0, y0 = pad + int(canonical.view_x0[view]), pad + int(canonical.view_y0[view])
+        full[y0:y0 + stored.shape[0], x0:x0 + stored.shape[1]] = stored
+        cu, cv = np.asarray(canonical.view_principal[view]) + pad - 0.5  # OpenCV: pixel centres on integers
+        rolled = cv2.warpAffine(full, cv2.getRotationMatrix2D((cu, cv), p_ref.theta_deg, 1.0), full.shape[1::-1])
+        assert abs((canonical_turn_deg(rolled) - turns[1] + 180) % 360 - 180) < 0.5
+        assert sample["ref_canonical_deg"] == turns[1]
+
+
+def test_the_canonical_turn_is_measured_on_the_image_as_given(packed, monkeypatch):
+    """Not on the stored view: its mask axis must have turned by the perturbation (as predict's input has)."""
+    import cv2
+
+    import pipeline.loader as loader_module
+    from pipeline.shards import decode_view
+
+    measured = []
+
+    class Recording(type(loader_module.CANONICAL)):
+        def turn_deg(self, rgba):
+            measured.append(rgba)
+            return super().turn_deg(rgba)
+
+    monkeypatch.setattr(loader_module, "CANONICAL", Recording())
+
+    def axis_deg(rgba):  # the mask's principal axis, from +u towards +v, mod 180
+        m = cv2.moments((rgba[..., 3] >= 128).astype(np.float32))
+        return np.degrees(0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))
+
+    dataset = PairDataset(packed["shards"] / "test", S, canonical=True)
+    checked = 0
+    for index in range(len(dataset)):
+        theta = dataset.perturbations(index)[1].theta_deg
+        if abs((theta + 90) % 180 - 90) < 20:  # an axis is only defined mod 180: keep turns it can tell apart
+            continue
+        measured.clear()
+        dataset[index]
+        stored = decode_view(dataset.view_bytes(int(dataset.pairs["ref"][index])))
+        turned_by = (axis_deg(stored) - axis_deg(measured[1]) + 90) % 180 - 90  # counter-clockwise on screen
+        assert abs((turned_by - theta + 90) % 180 - 90) < 8.0, (index, theta, turned_by)  # small masks: a few deg
+        checked += 1
+    assert checked >= 3
+
