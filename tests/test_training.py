@@ -70,12 +70,22 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path):
 
 
 def test_checkpoint_of_other_params_is_not_resumed(tmp_path):
+    """An interrupted run's checkpoint, then a run with other params (another fingerprint): from scratch."""
     loader = DataLoader(RandomPairs(), batch_size=4)
-    train(_model(), loader, _cfg(epochs=1), tmp_path / "last.pt", "fp-one")
-    first = torch.load(tmp_path / "last.pt", weights_only=False)
-    train(_model(), loader, _cfg(epochs=1), tmp_path / "last.pt", "fp-two")
-    second = torch.load(tmp_path / "last.pt", weights_only=False)
-    assert first["fingerprint"] == "fp-one" and second["fingerprint"] == "fp-two" and second["step"] == 2
+
+    def stop_after_first_epoch(epoch, _summary):
+        if epoch == 0:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):  # unfinished: resumable, were the fingerprint the same
+        train(_model(), loader, _cfg(), tmp_path / "last.pt", "fp-one", on_epoch=stop_after_first_epoch)
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["epoch"] == 0
+    other = _cfg(lr=3e-4)  # the changed params the fingerprint "fp-two" stands for
+    restarted = train(_model(), loader, other, tmp_path / "last.pt", "fp-two")
+    fresh = train(_model(), loader, other, tmp_path / "fresh" / "last.pt", "fp-two")
+    for (name, a), (_, b) in zip(fresh.state_dict().items(), restarted.state_dict().items()):
+        assert torch.equal(a, b), name  # a resumed run would carry fp-one's first epoch (lr 1e-3)
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["fingerprint"] == "fp-two"
 
 
 def test_nan_loss_stops_with_step_ids_and_terms(tmp_path):
