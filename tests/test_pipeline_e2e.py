@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import trimesh
 import yaml
@@ -97,10 +99,26 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
     assert set(report) == {"test", "val"} == set(breakdown)
     for method in ("sacpose", "identity", "canonical", "sift"):
         summary = report["test"][method]
-        assert summary["pairs"] > 0 and 0 <= summary["mae_deg"] <= 180
+        assert summary["pairs"] > 0
         assert set(summary) == {"pairs", "mae_deg", "median_deg", "acc15", "acc30"}  # headline numbers only
         assert list(breakdown["test"][method]["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
+    # every figure follows from the per-pair predictions, recomputed here with plain numpy
+    rows = pq.read_table(workdir / "metrics" / "predictions.parquet").to_pylist()
+    for split, methods in report.items():
+        for method, summary in methods.items():
+            mine = [r for r in rows if r["split"] == split and r["method"] == method]
+            dR_gt = np.array([r["dR_gt"] for r in mine]).reshape(-1, 3, 3)
+            dR_pred = np.array([r["dR_pred"] for r in mine]).reshape(-1, 3, 3)
+            cos = (np.einsum("pij,pij->p", dR_gt, dR_pred) - 1) / 2  # tr(A^T B) = sum of A * B
+            errors = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            assert np.allclose(errors, [r["error_deg"] for r in mine], atol=1e-6)
+            assert summary["pairs"] == len(mine)
+            assert np.isclose(summary["mae_deg"], errors.mean()) and np.isclose(summary["median_deg"], np.median(errors))
+            assert np.isclose(summary["acc30"], np.mean(errors < 30))
+            gt_angles = np.degrees(np.arccos(np.clip((np.trace(dR_gt, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+            if method == "identity":  # predicting no rotation errs by the ground-truth angle itself
+                assert np.allclose(errors, gt_angles, atol=1e-6)
 
     assert "sacpose" in dvc(workdir, "metrics", "show")
 

@@ -121,18 +121,15 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
     model = SACPose(replace(TINY, canonical_inplane=True), TINY_LOSS).eval()
     query, ref = read_rgba(root / "query.png"), read_rgba(root / "ref.png")
     base = predict(model, query, ref).dR
-    plain = SACPose(TINY, TINY_LOSS).eval()
-    plain_base = predict(plain, query, ref).dR
 
     def error(a, b):
         return float(angular_error_deg(torch.from_numpy(a), torch.from_numpy(b)))
 
-    errors, plain_errors = [], []
+    errors = []
     for theta in (35.0, -120.0, 170.0):
         turned = warp(ref, rotation_about(theta, (48.0, 48.0)), 96)  # about the principal point
         turn = fold_inplane(np.eye(3), theta)
         errors.append(error(turn @ base, predict(model, query, turned).dR))
-        plain_errors.append(error(turn @ plain_base, predict(plain, query, turned).dR))
-    # what is left is resampling the 32 px input twice instead of once
+    # what is left is resampling the 32 px input twice instead of once (a model without the
+    # canonical turn has no such guarantee, but no property says how far off it must be)
     assert max(errors) < 5.0, errors
-    assert min(plain_errors) > 20.0, plain_errors  # an untrained plain model has no such guarantee
