@@ -181,7 +181,7 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
 
     from pipeline.augment import make_background
     from pipeline.shards import decode_view
-    from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view, unfold_turns
+    from sacpose.preprocess import canonical_turn_deg, prepare_view, unfold_turns
 
     source = input_views(packed["views"])
     plain = PairDataset(packed["shards"] / "test", 64)
@@ -192,12 +192,14 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
         assert (sample["query_canonical_deg"], sample["ref_canonical_deg"]) == pytest.approx(turns)
         assert before["query_canonical_deg"] == before["ref_canonical_deg"] == 0.0
         p_query, p_ref = canonical.perturbations(index)
-        R_q = fold_inplane(view_R(canonical, source, index, "query"), p_query.theta_deg + turns[0])
-        R_r = fold_inplane(view_R(canonical, source, index, "ref"), p_ref.theta_deg + turns[1])
+        R_q = turned_R(view_R(canonical, source, index, "query"), p_query.theta_deg + turns[0])
+        R_r = turned_R(view_R(canonical, source, index, "ref"), p_ref.theta_deg + turns[1])
         assert np.allclose(sample["dR"].double().numpy(), R_r @ R_q.T, atol=1e-6)
         # unfolding the canonical label gives back the label of the images as stored
         assert np.allclose(unfold_turns(sample["dR"].double().numpy(), *turns), before["dR"].double().numpy(),
                            atol=1e-6)
+        assert np.allclose(before["dR"].double().numpy(), turned_R(view_R(canonical, source, index, "ref"), p_ref.theta_deg)
+                           @ turned_R(view_R(canonical, source, index, "query"), p_query.theta_deg).T, atol=1e-6)
         # the image is the stored view turned by the same total angle the label folds in
         view = int(canonical.pairs["ref"][index])
         stored = decode_view(canonical.view_bytes(view))
