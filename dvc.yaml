@@ -42,6 +42,8 @@ stages:
       - pipeline/objaverse.py
       - pipeline/views_release.py
       - pipeline/views.py
+      - pipeline/render_units.py
+      - pipeline/render_run.py
       - pipeline/executors.py
       - pipeline/shards.py
       - render
@@ -70,6 +72,8 @@ stages:
       - pipeline/procedural.py
       - pipeline/objaverse.py
       - pipeline/views.py
+      - pipeline/render_units.py
+      - pipeline/render_run.py
       - pipeline/executors.py
       - pipeline/views_release.py
       - pipeline/shards.py
@@ -102,6 +106,8 @@ stages:
       - pipeline/objaverse.py
       - pipeline/views_release.py
       - pipeline/views.py
+      - pipeline/render_units.py
+      - pipeline/render_run.py
       - pipeline/executors.py
       - pipeline/shards.py
       - sacpose/preprocess.py

@@ -46,8 +46,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from pipeline.meshsets import build_index, load_normalized_mesh, read_index  # noqa: E402
 from pipeline.params import MeshesConfig  # noqa: E402
-from pipeline.views import (contact_sheet_from_views, make_tasks, render_index, render_object,  # noqa: E402
-                            select_part, write_atomic)
+from pipeline.files import write_atomic
+from pipeline.render_run import render_index
+from pipeline.render_units import make_tasks, render_object, select_part
+from pipeline.views import contact_sheet_from_views
 from render import BlenderConfig, RenderConfig, make_renderer  # noqa: E402
 
 TARGETS = {"pyrender": 60.0, "blender-workbench": 10.0}  # pool views/s on the 2-core box at 256 px

@@ -28,7 +28,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 from pipeline.files import write_atomic  # noqa: E402
 from pipeline.meshsets import build_index  # noqa: E402
 from pipeline.params import MeshesConfig  # noqa: E402
-from pipeline.views import render_index  # noqa: E402
+from pipeline.render_run import render_index  # noqa: E402
 from pipeline.views_release import export_views_release, index_rows  # noqa: E402
 from render import RenderConfig  # noqa: E402
 

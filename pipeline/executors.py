@@ -1,9 +1,9 @@
 """Who runs the render stage's per-object work: processes on this machine, or a Ray cluster.
 
 Both executors keep one renderer per process for its whole life (a GL context or a bpy
-scene is expensive to start) and render an object with :func:`pipeline.views.render_shard`,
+scene is expensive to start) and render an object with :func:`pipeline.render_units.render_shard`,
 so their shards are byte-identical; the unit of work, its key and the resume rule are
-those of :mod:`pipeline.views`.
+those of :mod:`pipeline.render_units`, the shard format that of :mod:`pipeline.views`.
 
 - ``pool`` (:func:`run_pool`): ``workers`` spawned processes fed through pipes. Each writes
   its own objects' shards (atomically). A worker that dies is replaced and its object
@@ -32,8 +32,8 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.views import (ObjectResult, ObjectTask, RenderError, RunSummary, render_object, render_shard,
-                            write_reject, write_result)
+from pipeline.render_run import RenderError, RunSummary
+from pipeline.render_units import ObjectResult, ObjectTask, render_object, render_shard, write_reject, write_result
 from render.base import make_renderer
 from render.config import RenderConfig
 

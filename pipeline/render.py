@@ -4,7 +4,7 @@
                               --out data/views [--work DIR] [--workers W] [--contact-sheet PNG]
 
 Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
-``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`). With ``render.backend:
+``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`; the run: :mod:`pipeline.render_run`). With ``render.backend:
 views_release`` the same pool imports Zero123 renders instead of rendering (the index then
 lists uid folders; ``pipeline.views_release``). Rerunning renders only
 objects without a valid shard; ``--part I/N`` renders every N-th object from the I-th, and
@@ -24,8 +24,9 @@ from pathlib import Path
 
 from pipeline.cli import add_path, stage_parser, start_stage
 from pipeline.meshsets import read_index
-from pipeline.views import (RenderError, contact_sheet_from_views, parse_part, publish_views, render_index,
-                            summary_line)
+from pipeline.render_run import RenderError, publish_views, render_index, summary_line
+from pipeline.render_units import parse_part
+from pipeline.views import contact_sheet_from_views
 from pipeline.views_release import ViewsReleaseError, check_index_backend
 
 log = logging.getLogger("pipeline.render")

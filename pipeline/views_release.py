@@ -41,8 +41,8 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from pipeline.files import write_atomic
-from pipeline.views import (VIEW_SCHEMA, ObjectResult, ObjectTask, decode_mask, decode_rgb, encode_png,
-                            read_views, shard_bytes, shard_path, write_reject)
+from pipeline.render_units import ObjectResult, ObjectTask, write_reject
+from pipeline.views import VIEW_SCHEMA, decode_mask, decode_rgb, encode_png, read_views, shard_bytes, shard_path
 from render.camera import intrinsics
 from render.config import RenderConfig
 

@@ -25,7 +25,8 @@ from pipeline.meshsets import build_index  # noqa: E402
 from pipeline.pack import pack  # noqa: E402
 from pipeline.params import MeshesConfig, PackConfig, SplitConfig  # noqa: E402
 from pipeline.splits import make_split, write_split  # noqa: E402
-from pipeline.views import decode_mask, decode_rgb, read_views, render_index  # noqa: E402
+from pipeline.render_run import render_index  # noqa: E402
+from pipeline.views import decode_mask, decode_rgb, read_views  # noqa: E402
 from pipeline.views_release import export_views_release, index_rows  # noqa: E402
 from render import RenderConfig  # noqa: E402
 

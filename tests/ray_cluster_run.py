@@ -34,7 +34,7 @@ import pyarrow.parquet as pq  # noqa: E402
 
 from pipeline import executors  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
-from pipeline.views import RenderError, render_index  # noqa: E402
+from pipeline.render_run import RenderError, render_index  # noqa: E402
 from render import BlenderConfig  # noqa: E402
 
 WRITES: list[tuple[str, str, str]] = []

@@ -20,11 +20,13 @@ import yaml
 
 from pipeline.meshsets import INDEX_SCHEMA
 from pipeline.params import load_params
-from pipeline.views import (VIEW_SCHEMA, decode_mask, decode_rgb, parse_part, publish_views, read_views,
-                            render_index, select_part, sha256_file)
+from pipeline.files import sha256_file
+from pipeline.render_run import publish_views, render_index
+from pipeline.render_units import parse_part, select_part
+from pipeline.views import VIEW_SCHEMA, decode_mask, decode_rgb, read_views
 
 ROOT = Path(__file__).resolve().parents[1]
-RENDER = {"image_size": 64, "views_per_object": 8, "workers": 1, "seed": 3}
+RENDER = {"image_size": 64, "views_per_object": 8, "workers": 1, "seed": 3, "save_depth": False}
 
 
 def _coloured(mesh: trimesh.Trimesh, rgb) -> trimesh.Trimesh:
@@ -250,7 +252,8 @@ def test_blender_stage_is_deterministic(tiny, tmp_path, engine):
 
 
 def test_depth_png_round_trip_in_millimetres():
-    from pipeline.views import ObjectTask, decode_depth, encode_views
+    from pipeline.render_units import ObjectTask
+    from pipeline.views import decode_depth, encode_views
     from render import RenderConfig, View, make_camera
 
     config = RenderConfig(image_size=16, save_depth=True)
@@ -278,7 +281,7 @@ def test_the_pool_keeps_its_import_path_and_signature():
     import inspect
 
     from pipeline import executors
-    from pipeline.views import run_pool
+    from pipeline.executors import run_pool
 
     assert run_pool is executors.run_pool
     assert list(inspect.signature(run_pool).parameters) == ["tasks", "config", "out_dir", "workers", "progress",

@@ -23,7 +23,9 @@ from pipeline.meshsets import INDEX_SCHEMA, MeshSetError, build_index, discover,
 from pipeline.pack import pack
 from pipeline.params import MeshesConfig, PackConfig, SplitConfig
 from pipeline.splits import make_split, write_split
-from pipeline.views import decode_mask, decode_rgb, read_views, render_index, sha256_file
+from pipeline.files import sha256_file
+from pipeline.render_run import render_index
+from pipeline.views import decode_mask, decode_rgb, read_views
 from pipeline.views_release import (BLENDER_TO_OPENCV, ViewsReleaseError, check_index_backend,
                                     export_views_release, index_rows)
 from render import RenderConfig
@@ -31,7 +33,7 @@ from render.camera import look_at
 
 ROOT = Path(__file__).resolve().parents[1]
 CATEGORIES = ["car", "chair", "lamp", "mug"]
-RENDER = RenderConfig(image_size=64, views_per_object=8, workers=1)
+RENDER = RenderConfig(image_size=64, views_per_object=8, workers=1, save_depth=False)  # Zero123 renders have no depth
 IMPORT = RenderConfig(backend="views_release", workers=1)
 PACK = PackConfig(train_pairs_per_object=6, eval_pairs_per_object=4, min_mask_px=10)
 SPLIT = SplitConfig(test_categories=("lamp",), val_fraction=0.5)
