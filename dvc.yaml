@@ -38,6 +38,7 @@ stages:
       # the stage (meshsets imports views_release, which renders through the views pool)
       - pipeline/meshes.py
       - pipeline/meshsets.py
+      - pipeline/mesh_index.py
       - pipeline/procedural.py
       - pipeline/objaverse.py
       - pipeline/views_release.py
@@ -68,6 +69,7 @@ stages:
       - sacpose/__init__.py
       - sacpose/config.py
       - pipeline/render.py
+      - pipeline/mesh_index.py
       - pipeline/meshsets.py
       - pipeline/procedural.py
       - pipeline/objaverse.py
@@ -95,23 +97,13 @@ stages:
       - pipeline/config.py
       - pipeline/files.py
       - pipeline/params.py
-      - render
+      - render/__init__.py
+      - render/config.py
       - sacpose/__init__.py
       - sacpose/config.py
       - pipeline/split.py
       - pipeline/splits.py
-      # split reads the index through pipeline.meshsets (which imports the views pool)
-      - pipeline/meshsets.py
-      - pipeline/procedural.py
-      - pipeline/objaverse.py
-      - pipeline/views_release.py
-      - pipeline/views.py
-      - pipeline/render_units.py
-      - pipeline/render_run.py
-      - pipeline/executors.py
-      - pipeline/shards.py
-      - sacpose/preprocess.py
-      - sacpose/geometry.py
+      - pipeline/mesh_index.py
     params:
       - split
     outs:

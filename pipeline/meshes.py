@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import logging
 import sys
+
 from pipeline.cli import add_path, stage_parser, start_stage, timed
-from pipeline.meshsets import MeshSetError, build_index, write_index
+from pipeline.mesh_index import write_index
+from pipeline.meshsets import MeshSetError, build_index
 
 log = logging.getLogger("pipeline.meshes")
 SECTIONS = ("meshes",)  # the params sections this stage reads (dvc.yaml: its params)

@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import trimesh
 from tqdm import tqdm
 
 from pipeline import procedural
-from pipeline.files import atomic_path, sha256_file, write_atomic
+from pipeline.files import sha256_file, write_atomic
+from pipeline.mesh_index import INDEX_SCHEMA, read_index, write_index  # noqa: F401 - the index format
 
 if TYPE_CHECKING:  # render workers import this module: keep torch (via params) out of them
     from pipeline.params import MeshesConfig
@@ -31,15 +31,6 @@ if TYPE_CHECKING:  # render workers import this module: keep torch (via params) 
 log = logging.getLogger(__name__)
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
-INDEX_SCHEMA = pa.schema([
-    ("object_id", pa.string()), ("category", pa.string()), ("source_path", pa.string()),
-    ("mesh_path", pa.string()), ("sha256", pa.string()), ("n_vertices", pa.int64()),
-    ("n_faces", pa.int64()), ("extent_x", pa.float64()), ("extent_y", pa.float64()),
-    ("extent_z", pa.float64()), ("transform", pa.list_(pa.float64(), 16)),
-    ("status", pa.string()), ("reason", pa.string()),
-])
-
-
 class MeshSetError(ValueError):
     """A mesh set that cannot be indexed at all (as opposed to one bad object)."""
 
@@ -274,15 +265,3 @@ def summarise(rows: list[dict]) -> str:
     for r in rejected:
         log.info("rejected %s (%s): %s", r["object_id"], r["source_path"], r["reason"])
     return line
-
-
-def write_index(table: pa.Table, path: Path) -> None:
-    """Write the index atomically; parquet bytes depend only on the rows."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=False, write_statistics=False)
-
-
-def read_index(path: Path, only_ok: bool = True) -> list[dict]:
-    rows = pq.read_table(path).to_pylist()
-    return [r for r in rows if r["status"] == "ok"] if only_ok else rows

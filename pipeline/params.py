@@ -123,7 +123,8 @@ def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:
         raise ParamsError(f"{source}: {err}") from None
 
 
-def _read_mapping(path: Path) -> dict[str, Any]:
+def read_params_mapping(path: Path) -> dict[str, Any]:
+    """The parsed YAML mapping of a params (or profile) file; a missing or malformed file is a clear error."""
     if not path.is_file():
         raise ParamsError(f"{path}: params file not found (run from the repository root or pass --params)")
     try:
@@ -175,10 +176,10 @@ def load_params(path: str | Path = "params.yaml", sections: tuple[str, ...] = ()
     (``profiles/*.yaml``) applied on top of the file first.
     """
     path = Path(path)
-    data = _read_mapping(path)
+    data = read_params_mapping(path)
     source = str(path)
     if profile is not None:
-        data = apply_profile(data, _read_mapping(Path(profile)), str(profile))
+        data = apply_profile(data, read_params_mapping(Path(profile)), str(profile))
         source = f"{path} + {profile}"
     params = parse_params(data, source)
     for name in sections:

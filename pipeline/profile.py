@@ -16,7 +16,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.config import ParamsError
-from pipeline.params import _read_mapping, apply_profile, load_params, profile_overrides
+from pipeline.params import read_params_mapping, apply_profile, load_params, profile_overrides
 
 
 def main(argv=None) -> int:
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         load_params(args.params, profile=args.profile)  # validate the merged result first
-        base, profile = _read_mapping(args.params), _read_mapping(args.profile)
+        base, profile = read_params_mapping(args.params), read_params_mapping(args.profile)
     except ParamsError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

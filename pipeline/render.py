@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 from pipeline.cli import add_path, stage_parser, start_stage
-from pipeline.meshsets import read_index
+from pipeline.mesh_index import read_index
 from pipeline.render_run import RenderError, publish_views, render_index, summary_line
 from pipeline.render_units import parse_part
 from pipeline.views import contact_sheet_from_views

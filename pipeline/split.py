@@ -10,7 +10,7 @@ import logging
 import sys
 
 from pipeline.cli import add_path, stage_parser, start_stage, timed
-from pipeline.meshsets import read_index
+from pipeline.mesh_index import read_index
 from pipeline.splits import SplitError, make_split, write_split
 
 log = logging.getLogger("pipeline.split")

@@ -298,5 +298,6 @@ def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
     assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
     with (workdir / "render" / "camera.py").open("a") as handle:
         handle.write("\n# a change to the render library\n")
-    # render reruns; its views come out byte-identical, so DVC stops there
-    assert ran_stages(dvc(workdir, "repro")) == ["render"]
+    # render reruns, and meshes (views_release, which it can run, reads render.camera); their
+    # outputs come out byte-identical, so DVC stops there
+    assert ran_stages(dvc(workdir, "repro")) == ["meshes", "render"]
