@@ -19,7 +19,8 @@ from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
 from sacpose.config import TrainConfig
 
-__all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_overrides", "section_digest"]
+__all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_overrides", "read_params_mapping",
+           "section_digest"]
 
 
 @dataclass(frozen=True)

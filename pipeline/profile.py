@@ -16,7 +16,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.config import ParamsError
-from pipeline.params import read_params_mapping, apply_profile, load_params, profile_overrides
+from pipeline.params import apply_profile, load_params, profile_overrides, read_params_mapping
 
 
 def main(argv=None) -> int:
