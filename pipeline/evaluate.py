@@ -1,14 +1,18 @@
 """Stage ``evaluate``: the unseen-category scoreboard, model beside baselines on the same pairs.
 
-    python -m pipeline.evaluate [--params params.yaml]
+    python -m pipeline.evaluate [--params params.yaml] --shards data/shards --model models/sacpose.pt \
+        --metrics metrics/eval.json --breakdown metrics/eval_breakdown.json \
+        --predictions metrics/predictions.parquet --plots metrics/plots
 
-For ``test`` (unseen categories) and ``val`` (seen categories): mAE, median, Acc@15 and
-Acc@30, overall, per category and per ground-truth angle bin, for the model and every
-baseline in ``evaluate.baselines``, in ``metrics/eval.json``; per-pair predictions in
-``metrics/predictions.parquet``; accuracy-vs-threshold and error-vs-angle plots under
-``metrics/plots/`` (JSON for ``dvc plots``, PNG for the README). With ``evaluate.linemod.root``
-or ``evaluate.co3d.root`` set, also the ``linemod`` / ``co3d`` sections of real photographs
-(``pipeline.real_eval``).
+(dvc.yaml's command names every path.) For ``test`` (unseen categories) and ``val`` (seen
+categories), for the model and every baseline in ``evaluate.baselines``: the headline numbers
+(pairs, mAE, median, Acc@15, Acc@30) in ``--metrics`` (``{split: {method: summary}}``, what
+``dvc metrics show`` prints; a further benchmark adds a section beside test and val); the
+same per category and per ground-truth angle bin, and the pairs a baseline could not solve,
+in ``--breakdown`` (same layout, not a DVC metric); per-pair predictions in ``--predictions``;
+accuracy-vs-threshold and error-vs-angle plots under ``--plots`` (JSON for ``dvc plots``, PNG
+for the README). With ``evaluate.linemod.root`` or ``evaluate.co3d.root`` set, also the
+``linemod`` / ``co3d`` sections of real photographs (``pipeline.real_eval``), split the same way.
 """
 from __future__ import annotations
 
@@ -25,8 +29,8 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from pipeline.cli import stage_parser, start_stage, timed
-from pipeline.loader import PairDataset, make_loader
+from pipeline.cli import path_field, run_stage
+from pipeline.loader import CANONICAL, PairDataset, make_loader
 from pipeline.params import Params
 from pipeline.shards import decode_view
 from sacpose.baselines import SiftBaseline
@@ -34,15 +38,25 @@ from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
 from sacpose.checkpoint import load_model
 from sacpose.model import SACPose
-from sacpose.preprocess import fold_inplane, prepare_view, unfold_turns
+from sacpose.preprocess import fold_inplane, prepare_view
 from sacpose.training import resolve_device, rotation_errors
 
 log = logging.getLogger("pipeline.evaluate")
-SHARDS = Path("data/shards")
-MODEL_PATH = Path("models/sacpose.pt")
-METRICS = Path("metrics")
+SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
 SIFT_SIZE = 224  # SIFT gets the protocol's crop size, not the small model input: its best chance
 MODEL_NAME = "sacpose"
+
+
+@dataclass(frozen=True)
+class EvaluatePaths:
+    """What the evaluate stage reads and writes (dvc.yaml's command passes each)."""
+
+    shards: Path = path_field("packed splits: test/ and val/")
+    model: Path = path_field("the trained model file")
+    metrics: Path = path_field("eval.json to write: the headline numbers (the DVC metrics)")
+    breakdown: Path = path_field("per-category and per-angle-bin numbers to write (not a DVC metric)")
+    predictions: Path = path_field("per-pair predictions (parquet) to write")
+    plots: Path = path_field("folder for the dvc plots JSON and PNGs")
 
 
 @dataclass
@@ -74,7 +88,7 @@ def sift_view(dataset: PairDataset, view: int, theta_deg: float):
     turn; since the turn is folded into R (R' = Rz R), the crop's intrinsics are
     T @ K @ Rz^T, which is again a pinhole K (scale and shift only).
     """
-    rgba = decode_view(dataset.view_png(view))
+    rgba = decode_view(dataset.view_bytes(view))
     size = int(dataset.view_size[view])
     image, mask, transform = prepare_view(rgba, SIFT_SIZE, size, theta_deg, None,
                                           (dataset.view_x0[view], dataset.view_y0[view]))
@@ -105,15 +119,15 @@ def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.dev
     position = {int(pid): i for i, pid in enumerate(loader.dataset.pairs["pair_id"])}
     order = np.argsort([position[int(pid)] for pid in result["pair_id"]], kind="stable")
     dR = result["dR_pred"][order]
-    if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the stored ones
-        dR = np.stack([unfold_turns(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
+    if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the images as given
+        dR = np.stack([CANONICAL.unfold(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
     return MethodResult(dR, confidence=result["confidence"][order], seconds=time.perf_counter() - start)
 
 
 def run_canonical(dataset: PairDataset) -> MethodResult:
     """Identity between the canonically turned images: what the in-plane canonical pose alone recovers."""
     start = time.perf_counter()
-    dR = np.stack([unfold_turns(np.eye(3), *dataset.canonical_turns(i)) for i in range(len(dataset))])
+    dR = np.stack([CANONICAL.unfold(np.eye(3), *dataset.canonical_turns(i)) for i in range(len(dataset))])
     return MethodResult(dR, seconds=time.perf_counter() - start)
 
 
@@ -121,29 +135,43 @@ def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
     return angular_error_deg(torch.from_numpy(dR_gt), torch.from_numpy(np.asarray(dR_pred, dtype=np.float64))).numpy()
 
 
-def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device: torch.device):
-    dataset = PairDataset(SHARDS / name, params.model.image_size, augment=False, seed=params.pack.seed)
+def predict_methods(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device
+                    ) -> tuple[PairDataset, np.ndarray, dict[str, MethodResult]]:
+    """The split's pairs, their true dR and every model's and baseline's prediction (also for real photos)."""
+    # Only the pairs, poses and stored views are read here; each model's loader has its own input size.
+    dataset = PairDataset(split_dir, SIFT_SIZE, augment=False, seed=params.pack.seed)
     dR_gt = ground_truth(dataset)
-    gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     methods: dict[str, MethodResult] = {}
     for method, model in models.items():
-        methods[method] = run_model(model, SHARDS / name, params, device)
+        methods[method] = run_model(model, split_dir, params, device)
     if "identity" in params.evaluate.baselines:
         methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
     if "canonical" in params.evaluate.baselines:
         methods["canonical"] = run_canonical(dataset)
     if "sift" in params.evaluate.baselines:
         methods["sift"] = run_sift(dataset, params.evaluate.seed)
+    return dataset, dR_gt, methods
+
+
+def headline(summary: dict) -> dict:
+    """What ``dvc metrics show`` prints of a summary: pairs, mAE, median and the accuracies."""
+    return {k: v for k, v in summary.items() if k in ("pairs", "mae_deg", "median_deg") or k.startswith("acc")}
+
+
+def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device):
+    dataset, dR_gt, methods = predict_methods(split_dir, models, params, device)
+    name = dataset.split
+    gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     thresholds = params.evaluate.thresholds_deg
     categories = dataset.pairs["category"]
-    report, curves, rows = {}, {}, []
+    report, breakdown, curves, rows = {}, {}, {}, []
     for method, result in methods.items():
         log.info("%s %s: %d pairs in %.1f s", name, method, len(dR_gt), result.seconds)  # timing: log, not metrics
         errors = score(dR_gt, result.dR)
-        report[method] = {**summarise_errors(errors, thresholds),
-                          "per_category": per_group(errors, categories, thresholds),
-                          "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
-                          "fallback_pairs": result.fallbacks}
+        report[method] = summarise_errors(errors, thresholds)
+        breakdown[method] = {"per_category": per_group(errors, categories, thresholds),
+                             "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
+                             "fallback_pairs": result.fallbacks}
         curves[method] = (accuracy_curve(errors), per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg))
         for i in range(len(dataset)):
             rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),
@@ -151,7 +179,7 @@ def evaluate_split(name: str, models: dict[str, SACPose], params: Params, device
                          "dR_gt": dR_gt[i].reshape(-1).tolist(), "dR_pred": np.asarray(result.dR[i]).reshape(-1).tolist(),
                          "gt_angle_deg": float(gt_angle[i]), "error_deg": float(errors[i]),
                          "confidence": None if result.confidence is None else float(result.confidence[i])})
-    return report, curves, rows
+    return report, breakdown, curves, rows
 
 
 def write_plots(split: str, curves: dict, out_dir: Path, bin_deg: float) -> None:
@@ -189,42 +217,45 @@ PREDICTIONS_SCHEMA = pa.schema([
 ])
 
 
-def run(params: Params, model_path: Path = MODEL_PATH) -> dict:
+def run(params: Params, paths: EvaluatePaths) -> dict:
     device = resolve_device(params.train.device)
     models = {}
-    named = [(MODEL_NAME, model_path)] + [(Path(p).stem, Path(p)) for p in params.evaluate.compare_models]
+    named = [(MODEL_NAME, paths.model)] + [(Path(p).stem, Path(p)) for p in params.evaluate.compare_models]
     for name, path in named:
         if path.is_file():
             models[name], checkpoint = load_model(path, device)
             log.info("model %s: %s (split %s)", name, path, str(checkpoint.get("split_digest", "?"))[:12])
         else:
             log.warning("%s not found: %s is not scored", path, name)
-    report, rows = {}, []
+    report, breakdown, rows = {}, {}, []
     for split in ("test", "val"):
-        if not (SHARDS / split / "manifest.json").is_file():
+        if not (paths.shards / split / "manifest.json").is_file():
             log.warning("no %s split packed; skipped", split)
             continue
-        report[split], curves, split_rows = evaluate_split(split, models, params, device)
+        report[split], breakdown[split], curves, split_rows = evaluate_split(paths.shards / split, models, params,
+                                                                             device)
         rows += split_rows
-        write_plots(split, curves, METRICS / "plots", params.evaluate.angle_bin_deg)
+        write_plots(split, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
                      summary["acc15"] or 0.0, summary["acc30"] or 0.0)
     from pipeline.real_eval import real_sections  # it scores with this module's functions: imported here, no cycle
-    for section, (summary, section_rows) in real_sections(models, params, device).items():  # {} unless a root is set
-        report[section], rows = summary, rows + section_rows
-    METRICS.mkdir(parents=True, exist_ok=True)
-    (METRICS / "eval.json").write_text(json.dumps(report, indent=1, sort_keys=False))
-    pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), METRICS / "predictions.parquet")
+    for section, (methods, section_rows) in real_sections(models, params, device).items():  # {} unless a root is set
+        report[section] = {method: headline(summary) for method, summary in methods.items() if method != "protocol"}
+        breakdown[section] = {method: {k: v for k, v in summary.items() if k not in report[section].get(method, {})}
+                              for method, summary in methods.items()}
+        rows += section_rows
+    for path in (paths.metrics, paths.breakdown, paths.predictions):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    paths.metrics.write_text(json.dumps(report, indent=1, sort_keys=False))
+    paths.breakdown.write_text(json.dumps(breakdown, indent=1, sort_keys=False))
+    pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), paths.predictions)
     return report
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
-    with timed(log, "evaluate"):
-        run(params)
-    return 0
+    return run_stage(__doc__.splitlines()[0], EvaluatePaths, SECTIONS, run, log, argv)
 
 
 if __name__ == "__main__":

@@ -41,25 +41,18 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 import pyarrow as pa
+import torch
 
 from pipeline.params import Co3dConfig, LinemodConfig, Params
 from pipeline.shards import (PAIRS_SCHEMA, SCHEMAS, SHARD_SCHEMA_VERSION, VIEWS_SCHEMA, encode_rgba,
                              schema_fingerprint, write_manifest, write_table)
 from pipeline.splits import stable_int
 from sacpose.metrics import per_group, summarise_errors
-from sacpose.preprocess import canonical_turn_deg, crop_transform, mask_outline, rot_z
+from sacpose.geometry import rot_z
+from sacpose.preprocess import CanonicalTurn, crop_transform, mask_outline
 
 log = logging.getLogger("pipeline.real_eval")
 SHARD_LIMIT_BYTES = 256 * 2**20  # whole pairing units per shard; Arrow binary offsets are int32 (2 GiB)
-
-
-# The paper's table (protocol.md): mAE (deg), Acc@30 (%), Acc@15 (%) per method, on each dataset.
-PUBLISHED = {
-    "linemod": {"SAC-Pose": (27.2, 76.2, 41.8), "DVMNet": (36.8, 55.1, 23.8), "3DAHV": (41.7, 61.5, 29.9),
-                "SuperGlue": (64.8, 26.2, 14.3)},
-    "co3d": {"SAC-Pose": (14.2, 93.6, 80.2), "DVMNet": (19.9, 85.9, 62.3), "3DAHV": (28.5, 83.5, 71.0),
-             "SuperGlue": (67.2, 45.2, 37.7)},
-}
 
 
 class RealDataError(ValueError):
@@ -94,7 +87,7 @@ def inplane_angle_deg(R: np.ndarray) -> np.ndarray:
 def zero_inplane(R: np.ndarray) -> np.ndarray:
     """Rz(-a) R = Rx(b) Rz(c) (..., 3, 3): the same viewing direction without the in-plane turn."""
     a = inplane_angle_deg(R)
-    turn = np.stack([rot_z(-float(v)) for v in np.ravel(a)]).reshape(np.shape(a) + (3, 3))
+    turn = rot_z(torch.as_tensor(np.radians(-np.asarray(a, dtype=np.float64)))).numpy()  # (..., 3, 3)
     return turn @ np.asarray(R, dtype=np.float64)
 
 
@@ -209,7 +202,7 @@ def encode_photo(view: RealView, background: str, any_turn: bool = False) -> dic
         x0, y0 = (max(0, int(np.floor(c - reach))) for c in centre)
         x1, y1 = min(w, int(np.ceil(centre[0] + reach))), min(h, int(np.ceil(centre[1] + reach)))
     else:
-        x0, y0, x1, y1 = read_region(outline, max(h, w), principal, (0.0, canonical_turn_deg(rgba)), (h, w))
+        x0, y0, x1, y1 = read_region(outline, max(h, w), principal, (0.0, CanonicalTurn().turn_deg(rgba)), (h, w))
     return {"image_size": max(h, w), "x0": x0, "y0": y0, "rgba": encode_rgba(np.ascontiguousarray(rgba[y0:y1, x0:x1])),
             "R": view.R.reshape(-1).tolist(), "K": K.reshape(-1).tolist(),
             "cam_pos": np.asarray(view.cam_pos, dtype=np.float64).reshape(-1).tolist(),
@@ -297,18 +290,9 @@ class Predicted:
 
 def predict_split(split_dir: Path, models: dict, params: Params, device) -> Predicted:
     """The model(s) and baselines on a packed split, through ``pipeline.evaluate`` exactly as on the test split."""
-    from pipeline import evaluate as ev  # evaluate imports this module inside run(): no import cycle
-    from pipeline.loader import PairDataset
+    from pipeline.evaluate import predict_methods  # evaluate imports this module inside run(): no import cycle
 
-    dataset = PairDataset(split_dir, params.model.image_size, augment=False, seed=params.pack.seed)
-    dR_gt = ev.ground_truth(dataset)
-    methods = {method: ev.run_model(model, split_dir, params, device) for method, model in models.items()}
-    if "identity" in params.evaluate.baselines:
-        methods["identity"] = ev.MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
-    if "canonical" in params.evaluate.baselines:
-        methods["canonical"] = ev.run_canonical(dataset)
-    if "sift" in params.evaluate.baselines:
-        methods["sift"] = ev.run_sift(dataset, params.evaluate.seed)
+    dataset, dR_gt, methods = predict_methods(split_dir, models, params, device)
     return Predicted(np.asarray(dataset.pairs["pair_id"]), list(dataset.pairs["object_id"]),
                      list(dataset.pairs["category"]), dR_gt, methods)
 

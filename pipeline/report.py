@@ -1,8 +1,10 @@
 """Stage ``report``: pictures a person would rather look at, and one static page.
 
-    python -m pipeline.report [--params params.yaml]
+    python -m pipeline.report [--params params.yaml] --metrics metrics/eval.json \
+        --predictions metrics/predictions.parquet --plots metrics/plots --test-shards data/shards/test \
+        --live-plots dvclive/plots/metrics --out reports
 
-Writes ``reports/``: ``test_pairs.png`` (test pairs as the model sees them: query,
+(dvc.yaml's command names every path.) Writes ``--out``: ``test_pairs.png`` (test pairs as the model sees them: query,
 reference, masks), ``qualitative_<category>.png`` (the paper's figure: the query with the
 pose drawn as axis arrows, ground truth in blue, prediction in green, R_query = dR^T R_ref,
 for the best, median and worst pair of each unseen category), ``curves_test.png``
@@ -18,36 +20,23 @@ import json
 import logging
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.cli import stage_parser, start_stage
+from pipeline.cli import path_field, run_stage
 from pipeline.loader import PairDataset, preview
 from pipeline.params import Params
+from sacpose.drawing import draw_axes
 from sacpose.preprocess import fold_inplane
 
 log = logging.getLogger("pipeline.report")
-SHARDS = Path("data/shards")
-METRICS = Path("metrics")
-REPORTS = Path("reports")
+SECTIONS = ("evaluate", "train")  # the params sections this stage reads (dvc.yaml: its params)
 TILE = 192
 GT_COLOUR, PRED_COLOUR = (40, 90, 255), (30, 200, 60)  # RGB: blue, green
-
-
-def draw_axes(image: np.ndarray, R: np.ndarray, colour, thickness: int = 2) -> None:
-    """Arrows of the world axes as the camera R (world-to-camera, OpenCV) sees them, from the centre."""
-    size = image.shape[0]
-    centre = np.array([size / 2, size / 2])
-    for i, name in enumerate("xyz"):
-        direction = R[:, i]  # world axis i in camera coordinates: x right, y down
-        tip = centre + direction[:2] * size * 0.32
-        cv2.arrowedLine(image, tuple(int(v) for v in centre), tuple(int(v) for v in tip), colour, thickness,
-                        tipLength=0.12, line_type=cv2.LINE_AA)
-        cv2.putText(image, name, tuple(int(v) for v in tip + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1,
-                    cv2.LINE_AA)
 
 
 def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: str) -> np.ndarray:
@@ -59,16 +48,16 @@ def pose_tile(dataset: PairDataset, index: int, dR_pred: np.ndarray, caption: st
     tiles = []
     for key in ("query", "ref"):
         tiles.append(np.ascontiguousarray(sample[key].permute(1, 2, 0).numpy()))  # uint8 from the loader
-    draw_axes(tiles[0], R_query, GT_COLOUR, 3)
-    draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2)
-    draw_axes(tiles[1], R_ref, GT_COLOUR, 2)
+    draw_axes(tiles[0], R_query, GT_COLOUR, 3, labels=True)
+    draw_axes(tiles[0], dR_pred.T @ R_ref, PRED_COLOUR, 2, labels=True)
+    draw_axes(tiles[1], R_ref, GT_COLOUR, 2, labels=True)
     row = np.concatenate([tiles[0], np.full((TILE, 4, 3), 255, np.uint8), tiles[1]], axis=1)
     bar = np.full((20, row.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, caption, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     return np.concatenate([bar, row], axis=0)
 
 
-def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Path]:
+def qualitative(dataset: PairDataset, predictions, method: str, out: Path) -> dict[str, Path]:
     """Best, median and worst test pair of each category for ``method``; returns the PNG paths."""
     rows = [r for r in predictions if r["split"] == "test" and r["method"] == method]
     index_of = {int(pid): i for i, pid in enumerate(dataset.pairs["pair_id"])}
@@ -79,13 +68,10 @@ def qualitative(dataset: PairDataset, predictions, method: str) -> dict[str, Pat
         tiles = [pose_tile(dataset, index_of[int(r["pair_id"])], np.asarray(r["dR_pred"]).reshape(3, 3),
                            f"{label}: {r['object_id']} error {r['error_deg']:.1f} deg (gt {r['gt_angle_deg']:.0f})")
                  for label, r in picks]
-        path = REPORTS / f"qualitative_{category}.png"
+        path = out / f"qualitative_{category}.png"
         cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=0), cv2.COLOR_RGB2BGR))
         written[category] = path
     return written
-
-
-LIVE_PLOTS = Path("dvclive/plots/metrics")
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -138,16 +124,25 @@ def metrics_table(report: dict) -> str:
     return f"<table id=\"metrics\">{head}{''.join(cells)}</table>"
 
 
-def real_tables(report: dict) -> str:
-    """HTML per real-image section of eval.json (linemod, co3d): its protocol, per-object (or
-    per-category) mAE / Acc@30 of each method, and the paper's published rows beside them."""
-    from pipeline.real_eval import PUBLISHED
+# The paper's rows beside the real-image sections: (mAE, Acc@30 %, Acc@15 %), protocol.md's tables.
+PUBLISHED = {
+    "linemod": {"SAC-Pose": (27.2, 76.2, 41.8), "DVMNet": (36.8, 55.1, 23.8), "3DAHV": (41.7, 61.5, 29.9),
+                "SuperGlue": (64.8, 26.2, 14.3)},
+    "co3d": {"SAC-Pose": (14.2, 93.6, 80.2), "DVMNet": (19.9, 85.9, 62.3), "3DAHV": (28.5, 83.5, 71.0),
+             "SuperGlue": (67.2, 45.2, 37.7)},
+}
 
+
+def real_tables(report: dict, breakdown: dict) -> str:
+    """HTML per real-image section (linemod, co3d): its protocol, per-object (or per-category)
+    mAE / Acc@30 of each method (from the breakdown), and the paper's published rows beside them."""
     parts = []
     for name in ("linemod", "co3d"):
-        section = report.get(name)
-        if not section:
+        if not report.get(name):
             continue
+        section = {method: {**breakdown.get(name, {}).get(method, {}), **summary}
+                   for method, summary in report[name].items()}
+        section["protocol"] = breakdown.get(name, {}).get("protocol", {})
         methods = [m for m in section if m != "protocol"]
         per = "per_object" if "per_object" in section[methods[0]] else "per_category"
         groups = list(section[methods[0]][per])
@@ -168,7 +163,7 @@ def real_tables(report: dict) -> str:
     return "".join(parts)
 
 
-def write_page(report: dict, images: dict[str, Path]) -> Path:
+def write_page(report: dict, breakdown: dict, images: dict[str, Path], out: Path) -> Path:
     figures = "".join(f"<figure><img src=\"{html.escape(p.name)}\" alt=\"{html.escape(t)}\">"
                       f"<figcaption>{html.escape(t)}</figcaption></figure>" for t, p in images.items())
     page = f"""<!doctype html>
@@ -178,43 +173,55 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
 <body><h1>SAC-Pose: relative rotation on unseen categories</h1>
 <p>test = unseen categories, val = seen categories. Pose arrows: ground truth blue, prediction green.</p>
 {metrics_table(report)}
-{real_tables(report)}
+{real_tables(report, breakdown)}
 {figures}
 </body></html>
 """
-    path = REPORTS / "index.html"
+    path = out / "index.html"
     path.write_text(page)
     return path
 
 
-def run(params: Params) -> Path:
-    REPORTS.mkdir(parents=True, exist_ok=True)
-    report = json.loads((METRICS / "eval.json").read_text())
-    predictions = pq.read_table(METRICS / "predictions.parquet").to_pylist()
-    dataset = PairDataset(SHARDS / "test", TILE, augment=False)
+@dataclass(frozen=True)
+class ReportPaths:
+    """What the report stage reads and writes (dvc.yaml's command passes each)."""
+
+    metrics: Path = path_field("evaluate's eval.json (headline numbers)")
+    breakdown: Path = path_field("evaluate's eval_breakdown.json (per group, real-image protocols)")
+    predictions: Path = path_field("evaluate's per-pair predictions")
+    plots: Path = path_field("evaluate's plots folder (curves_test.png)")
+    test_shards: Path = path_field("the packed test split")
+    live_plots: Path = path_field("dvclive's plots/metrics folder")
+    out: Path = path_field("the report folder to write")
+
+
+def run(params: Params, paths: ReportPaths) -> Path:
+    paths.out.mkdir(parents=True, exist_ok=True)
+    report = json.loads(paths.metrics.read_text())
+    breakdown = json.loads(paths.breakdown.read_text()) if paths.breakdown.is_file() else {}
+    predictions = pq.read_table(paths.predictions).to_pylist()
+    dataset = PairDataset(paths.test_shards, TILE, augment=False)
     rng = np.random.default_rng(params.evaluate.seed)
     chosen = np.sort(rng.choice(len(dataset), size=min(8, len(dataset)), replace=False))
-    images = {"test pairs as the model sees them (query, reference, masks)": REPORTS / "test_pairs.png"}
+    images = {"test pairs as the model sees them (query, reference, masks)": paths.out / "test_pairs.png"}
     cv2.imwrite(str(images[next(iter(images))]), cv2.cvtColor(preview(dataset, chosen), cv2.COLOR_RGB2BGR))
-    curves = METRICS / "plots" / "curves_test.png"
+    curves = paths.plots / "curves_test.png"
     if curves.is_file():
-        images["accuracy vs threshold and error vs angle, unseen categories"] = REPORTS / "curves_test.png"
-        shutil.copyfile(curves, REPORTS / "curves_test.png")
-    curve = learning_curve(LIVE_PLOTS, params.train.log_every_steps, REPORTS / "learning_curve.png")
+        images["accuracy vs threshold and error vs angle, unseen categories"] = paths.out / "curves_test.png"
+        shutil.copyfile(curves, paths.out / "curves_test.png")
+    curve = learning_curve(paths.live_plots, params.train.log_every_steps, paths.out / "learning_curve.png")
     if curve is not None:
         images["learning curve: training pairs and validation, mAE per epoch"] = curve
     method = "sacpose" if "sacpose" in report.get("test", {}) else next(iter(report.get("test", {"identity": 0})))
-    for category, path in qualitative(dataset, predictions, method).items():
+    for category, path in qualitative(dataset, predictions, method, paths.out).items():
         images[f"{category}: best, median and worst pair ({method})"] = path
-    page = write_page(report, images)
+    page = write_page(report, breakdown, images, paths.out)
     log.info("wrote %s with %d images", page, len(images))
     return page
 
 
 def main(argv=None) -> int:
-    _, params = start_stage(stage_parser(__doc__.splitlines()[0]), argv)
-    run(params)
-    return 0
+    return run_stage(__doc__.splitlines()[0], ReportPaths, SECTIONS, run, log, argv)
 
 
 if __name__ == "__main__":

@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 from .checkpoint import CheckpointError, load_model
+from .drawing import AXIS_COLOURS, draw_axes
 from .geometry import matrix_to_axis_angle, matrix_to_quaternion
 from .model import SACPose
-from .preprocess import CANONICAL_MIN_STRENGTH, canonical_turn_deg, canonical_turn_strength, prepare_view, unfold_turns
+from .preprocess import CANONICAL_MIN_STRENGTH, CanonicalTurn, canonical_turn_strength, prepare_view
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,8 @@ def model_inputs(rgba: np.ndarray, size: int, turn_deg: float = 0.0) -> tuple[to
 def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Prediction:
     """dR between the two images as given; a model with canonical_inplane sees them canonically turned."""
     size = model.cfg.image_size
-    turns = [canonical_turn_deg(rgba) if model.cfg.canonical_inplane else 0.0 for rgba in (query_rgba, ref_rgba)]
+    canonical = CanonicalTurn(model.cfg.canonical_inplane)  # the transform the loader applies in training
+    turns = [canonical.turn_deg(rgba) for rgba in (query_rgba, ref_rgba)]
     if model.cfg.canonical_inplane:
         for name, rgba in (("query", query_rgba), ("reference", ref_rgba)):
             strength = canonical_turn_strength(rgba)
@@ -109,7 +111,7 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
     ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model(query[None], ref[None], symmetric=False, reconstruct=False)
     confidence = out.get("confidence")
-    return Prediction(unfold_turns(out["dR"][0].double().numpy(), *turns),
+    return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns),
                       float(confidence.mean()) if confidence is not None else float("nan"))
 
 
@@ -120,12 +122,7 @@ def draw_overlay(query_rgba: np.ndarray, ref_rgba: np.ndarray, dR: np.ndarray, s
     for rgba, R in ((query_rgba, dR.T), (ref_rgba, np.eye(3))):
         image, _ = model_inputs(rgba, size)
         tile = np.ascontiguousarray((image.permute(1, 2, 0).numpy() * 255).astype(np.uint8))
-        centre = np.array([size / 2, size / 2])
-        for axis, colour in zip(R.T, ((255, 60, 60), (60, 220, 60), (80, 120, 255))):
-            tip = centre + axis[:2] * size * 0.3
-            cv2.arrowedLine(tile, tuple(int(v) for v in centre), tuple(int(v) for v in tip), colour, 2,
-                            tipLength=0.15)
-        tiles.append(tile)
+        tiles.append(draw_axes(tile, R, AXIS_COLOURS))
     return np.concatenate(tiles, axis=1)
 
 

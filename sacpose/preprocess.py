@@ -24,12 +24,16 @@ Nothing here imports ``pipeline`` or ``render``.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
 
+from .geometry import rot_z
+
 __all__ = [
-    "rot_z", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
+    "CanonicalTurn", "turn_image", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
     "crop_transform", "warp", "composite", "to_tensor", "prepare_view", "image_to_float", "mask_to_float", "patch_surface_points",
 ]
 
@@ -56,9 +60,9 @@ CANONICAL_MIN_STRENGTH = 0.02  # below: the shading barely says which side is br
 def canonical_turn_strength(rgba: np.ndarray) -> float:
     """How clearly the shading fixes the canonical turn: centroid offset / the mask's RMS radius.
 
-    On the default renders (light from above) the median is about 0.05 and 14 % of the test views
-    fall below CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a
-    flat-coloured photo, falls below it too, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
+    Renders lit from one side (the default: light from above) score well above
+    CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a flat-coloured photo,
+    falls below it, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
     """
     du, dv, radius = _intensity_offset(rgba, "canonical_turn_strength")
     return float(np.hypot(du, dv) / radius) if radius > 0 else 0.0
@@ -72,10 +76,9 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     uint8, luminance = mean of RGB over the mask (alpha >= 128). The vector between the two
     centroids turns with the image, so for any turn theta ``theta + canonical_turn_deg(turned)
     == canonical_turn_deg(rgba)`` (mod 360): an in-plane turn of the input is undone, and what
-    is left of the relative in-plane rotation is what the two views' shading disagrees on. On
-    the default set it beats the mask's principal axis resolved by its third moment (test
-    mAE 70.7 vs 91.9 deg as identity in the turned frames; flip right 87 % vs 66 %), because
-    light from above makes the same side bright in both views. Empty or flat object: 0.
+    is left of the relative in-plane rotation is what the two views' shading disagrees on. It
+    relies on light from one side making the same side bright in both views (the ``canonical``
+    baseline of ``pipeline.evaluate`` measures what it recovers). Empty or flat object: 0.
     """
     du, dv, _ = _intensity_offset(rgba, "canonical_turn_deg")
     if du * du + dv * dv < 1e-12:
@@ -85,20 +88,40 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     return float((theta + 180.0) % 360.0 - 180.0)
 
 
+@dataclass(frozen=True)
+class CanonicalTurn:
+    """``model.canonical_inplane`` as one transform, the same for training, evaluation and predict.
+
+    Each input image is measured as it is given (:func:`canonical_turn_deg` of the image the
+    model would be handed, not of some other frame of it), turned by that much before the
+    model sees it (its R folds the turn: :func:`fold_inplane`), and the model's dR between the
+    turned images is unfolded back to the images as given (:func:`unfold_turns`).
+    ``enabled=False`` (a model without the canonical turn): no turn, dR unchanged.
+    """
+
+    enabled: bool = True
+
+    def turn_deg(self, rgba: np.ndarray) -> float:
+        """The counter-clockwise turn (deg) this transform gives the image ``rgba`` (H, W, 4) uint8."""
+        return canonical_turn_deg(rgba) if self.enabled else 0.0
+
+    def unfold(self, dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> np.ndarray:
+        """dR (3, 3) between the turned images -> dR between the images as given."""
+        return unfold_turns(dR, query_turn_deg, ref_turn_deg)
+
+
 def unfold_turns(dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> np.ndarray:
     """dR between turned images -> dR between the images before the turns (inverse of folding both).
 
     Folding gives R' = Rz(-t) R per image, so dR' = Rz(-t_ref) dR Rz(t_query) and
     dR = Rz(t_ref) dR' Rz(-t_query).
     """
-    return rot_z(ref_turn_deg) @ np.asarray(dR, dtype=np.float64) @ rot_z(-query_turn_deg)
+    return _rz(ref_turn_deg) @ np.asarray(dR, dtype=np.float64) @ _rz(-query_turn_deg)
 
 
-def rot_z(theta_deg: float) -> np.ndarray:
-    """(3, 3) rotation by ``theta_deg`` about +z: [[c, -s, 0], [s, c, 0], [0, 0, 1]]."""
-    t = np.deg2rad(theta_deg)
-    c, s = np.cos(t), np.sin(t)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def _rz(theta_deg: float) -> np.ndarray:
+    """:func:`sacpose.geometry.rot_z` of ``theta_deg`` degrees as a (3, 3) float64 array."""
+    return rot_z(torch.tensor(np.deg2rad(theta_deg), dtype=torch.float64)).numpy()
 
 
 def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:
@@ -110,7 +133,7 @@ def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"fold_inplane: R must have shape (3, 3), got {R.shape}")
-    return rot_z(-theta_deg) @ R
+    return _rz(-theta_deg) @ R
 
 
 def rotation_about(theta_deg: float, center: tuple[float, float]) -> np.ndarray:
@@ -125,6 +148,21 @@ def rotation_about(theta_deg: float, center: tuple[float, float]) -> np.ndarray:
     return np.array([[c, s, (1 - c) * cx - s * cy],
                      [-s, c, s * cx + (1 - c) * cy],
                      [0.0, 0.0, 1.0]])
+
+
+def turn_image(image: np.ndarray, theta_deg: float, centre: tuple[float, float]) -> np.ndarray:
+    """``image`` (H, W[, C]) uint8 turned counter-clockwise on screen by ``theta_deg`` about ``centre``.
+
+    On a square canvas that holds all of the turned image (placed anywhere: only its content
+    matters to :func:`canonical_turn_deg`): what a camera rolled by theta would have recorded,
+    resampled once (bilinear), as :func:`warp` resamples.
+    """
+    h, w = image.shape[:2]
+    turn = rotation_about(theta_deg, centre)
+    corners = np.array([[0.0, 0.0, 1.0], [w, 0.0, 1.0], [0.0, h, 1.0], [w, h, 1.0]]) @ turn.T  # (4, 3)
+    lo, hi = np.floor(corners[:, :2].min(axis=0)), np.ceil(corners[:, :2].max(axis=0))
+    shift = np.array([[1.0, 0.0, -lo[0]], [0.0, 1.0, -lo[1]], [0.0, 0.0, 1.0]])
+    return warp(image, shift @ turn, int((hi - lo).max()))
 
 
 # --- the square box around the mask -------------------------------------------------------------
@@ -324,7 +362,7 @@ def patch_surface_points(depth: np.ndarray, offset: tuple[float, float], K: np.n
     y = (v - cy) / fy
     rays = np.stack([(u - cx - skew * y) / fx, y, np.ones_like(u)], axis=-1)  # (G n, G n, 3) K^-1 [u, v, 1]
     camera = rays * z[..., None] + (np.asarray(R) @ np.asarray(cam_pos, dtype=np.float64))  # minus the centre -R c
-    turned = camera @ rot_z(-theta_deg).T  # R' X_world
+    turned = camera @ _rz(-theta_deg).T  # R' X_world
     cells = valid.reshape(grid, n, grid, n).sum(axis=(1, 3)).reshape(-1)  # (G^2,) samples on the object
     sums = (turned * valid[..., None]).reshape(grid, n, grid, n, 3).sum(axis=(1, 3)).reshape(-1, 3)
     points = sums / np.maximum(cells, 1)[:, None]

@@ -8,7 +8,8 @@ import pytest
 
 from pipeline.meshsets import build_index, load_normalized_mesh
 from pipeline.params import MeshesConfig
-from pipeline.views import read_views, render_index
+from pipeline.render_run import render_index
+from pipeline.views import read_views
 from render import RenderConfig
 
 CATEGORIES = ("car", "chair", "mug")

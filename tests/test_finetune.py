@@ -11,11 +11,11 @@ from pipeline.finetune import finetune
 from pipeline.params import parse_params
 from pipeline.real_eval import RealDataError, real_sections
 from sacpose.checkpoint import load_model, save_model
-from sacpose.config import LossConfig
 from sacpose.model import SACPose
 from sacpose.training import weights_digest
 from tests.real_fixtures import rendered  # noqa: F401 - a fixture
 from tests.test_real_eval import TINY
+from tests.tiny import TINY_LOSS
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def setup(rendered, tmp_path_factory):
     base = tmp_path_factory.mktemp("finetune")
     export_bop(rendered["views"], base / "lm")
     torch.manual_seed(0)
-    save_model(base / "init.pt", SACPose(TINY, LossConfig()), {"model": to_mapping(TINY), "loss": to_mapping(LossConfig())})
+    save_model(base / "init.pt", SACPose(TINY, TINY_LOSS), {"model": to_mapping(TINY), "loss": to_mapping(TINY_LOSS)})
     params = parse_params({"train": {"epochs": 1, "batch_size": 4, "device": "cpu", "warmup_steps": 1},
                            "evaluate": {"linemod": {"root": str(base / "lm"), "objects": ["3"], "pairs_per_object": 4}}})
     return base, params

@@ -8,8 +8,6 @@ import torch
 from torch.utils.data import DataLoader
 
 from pipeline.loader import PairDataset, PairSampler, make_loader
-from pipeline.pairs import rotation_angle_deg
-from sacpose.preprocess import rot_z
 from tests.synthetic_views import build_packed, input_views
 
 S = 32
@@ -18,6 +16,13 @@ S = 32
 @pytest.fixture(scope="module")
 def packed(tmp_path_factory):
     return build_packed(tmp_path_factory.mktemp("packed"))
+
+
+def turned_R(R, theta_deg):
+    """R of the image turned counter-clockwise on screen by theta, written out: a camera point
+    (x, y, z) of the turned image is (c x + s y, -s x + c y, z) (image y points down)."""
+    c, s = np.cos(np.deg2rad(theta_deg)), np.sin(np.deg2rad(theta_deg))
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
 
 
 def view_R(dataset, source, index, side):
@@ -50,7 +55,7 @@ def test_eval_dR_folds_the_stored_reference_turn_into_the_view_rotations(packed)
     for index in range(len(dataset)):
         theta = float(dataset.pairs["ref_theta_deg"][index])
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
-        expected = rot_z(-theta) @ R_r @ R_q.T  # reference image turned counter-clockwise by theta
+        expected = turned_R(R_r, theta) @ R_q.T  # reference image turned counter-clockwise by theta
         assert np.allclose(dataset[index]["dR"].numpy(), expected, atol=1e-6)
         turned += abs(theta) > 1
     assert turned > len(dataset) // 2
@@ -76,7 +81,7 @@ def test_training_augmentation_is_fresh_per_epoch_and_reproducible(packed):
     for index in range(8):
         q, r = dataset.perturbations(index, 0)
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
-        expected = rot_z(-r.theta_deg) @ R_r @ (rot_z(-q.theta_deg) @ R_q).T
+        expected = turned_R(R_r, r.theta_deg) @ turned_R(R_q, q.theta_deg).T
         assert np.allclose(dataset[(0, index)]["dR"].numpy(), expected, atol=1e-6)
 
 
@@ -166,14 +171,17 @@ def test_unperturbed_sample_dR_is_the_stored_camera_dR(packed):
         dR = dataset[index]["dR"].double().numpy()
         R_q, R_r = view_R(dataset, source, index, "query"), view_R(dataset, source, index, "ref")
         assert np.allclose(dR, R_r @ R_q.T, atol=1e-6)
-        assert np.isclose(rotation_angle_deg(dR), dataset.pairs["angle_deg"][index], atol=1e-3)
+        angle = np.degrees(np.arccos((np.trace(R_r @ R_q.T) - 1) / 2))  # of the rendered cameras
+        assert np.isclose(angle, dataset.pairs["angle_deg"][index], atol=1e-3)
 
 
 def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
     """canonical=True: each image is turned on to its canonical pose and dR follows the turned cameras."""
+    import cv2
+
     from pipeline.augment import make_background
     from pipeline.shards import decode_view
-    from sacpose.preprocess import canonical_turn_deg, fold_inplane, prepare_view, unfold_turns
+    from sacpose.preprocess import canonical_turn_deg, prepare_view, unfold_turns
 
     source = input_views(packed["views"])
     plain = PairDataset(packed["shards"] / "test", 64)
@@ -184,18 +192,65 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
         assert (sample["query_canonical_deg"], sample["ref_canonical_deg"]) == pytest.approx(turns)
         assert before["query_canonical_deg"] == before["ref_canonical_deg"] == 0.0
         p_query, p_ref = canonical.perturbations(index)
-        R_q = fold_inplane(view_R(canonical, source, index, "query"), p_query.theta_deg + turns[0])
-        R_r = fold_inplane(view_R(canonical, source, index, "ref"), p_ref.theta_deg + turns[1])
+        R_q = turned_R(view_R(canonical, source, index, "query"), p_query.theta_deg + turns[0])
+        R_r = turned_R(view_R(canonical, source, index, "ref"), p_ref.theta_deg + turns[1])
         assert np.allclose(sample["dR"].double().numpy(), R_r @ R_q.T, atol=1e-6)
         # unfolding the canonical label gives back the label of the images as stored
         assert np.allclose(unfold_turns(sample["dR"].double().numpy(), *turns), before["dR"].double().numpy(),
                            atol=1e-6)
+        assert np.allclose(before["dR"].double().numpy(), turned_R(view_R(canonical, source, index, "ref"), p_ref.theta_deg)
+                           @ turned_R(view_R(canonical, source, index, "query"), p_query.theta_deg).T, atol=1e-6)
         # the image is the stored view turned by the same total angle the label folds in
         view = int(canonical.pairs["ref"][index])
-        stored = decode_view(canonical.view_png(view))
-        turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), canonical_turn_deg(stored),
+        stored = decode_view(canonical.view_bytes(view))
+        turned, _, _ = prepare_view(stored, 64, int(canonical.view_size[view]), p_ref.theta_deg + turns[1],
                                     make_background(p_ref.bg_kind, p_ref.bg_seed, 64),
                                     (canonical.view_x0[view], canonical.view_y0[view]),
                                     tuple(canonical.view_principal[view]), uint8=True)
         assert torch.equal(turned, sample["ref"])
-        assert abs((canonical_turn_deg(stored) - p_ref.theta_deg - turns[1] + 180) % 360 - 180) < 1e-6
+        # and the canonical turn is measured on the image as given (as predict measures its input):
+        # the full render rolled by the perturbation, built here with OpenCV on a padded canvas
+        side, pad = int(canonical.view_size[view]), int(canonical.view_size[view])
+        full = np.zeros((side + 2 * pad, side + 2 * pad, 4), np.uint8)
+        x0, y0 = pad + int(canonical.view_x0[view]), pad + int(canonical.view_y0[view])
+        full[y0:y0 + stored.shape[0], x0:x0 + stored.shape[1]] = stored
+        cu, cv = np.asarray(canonical.view_principal[view]) + pad - 0.5  # OpenCV: pixel centres on integers
+        rolled = cv2.warpAffine(full, cv2.getRotationMatrix2D((cu, cv), p_ref.theta_deg, 1.0), full.shape[1::-1])
+        assert abs((canonical_turn_deg(rolled) - turns[1] + 180) % 360 - 180) < 0.5
+        assert sample["ref_canonical_deg"] == turns[1]
+
+
+def test_the_canonical_turn_is_measured_on_the_image_as_given(packed, monkeypatch):
+    """Not on the stored view: its mask axis must have turned by the perturbation (as predict's input has)."""
+    import cv2
+
+    import pipeline.loader as loader_module
+    from pipeline.shards import decode_view
+
+    measured = []
+
+    class Recording(type(loader_module.CANONICAL)):
+        def turn_deg(self, rgba):
+            measured.append(rgba)
+            return super().turn_deg(rgba)
+
+    monkeypatch.setattr(loader_module, "CANONICAL", Recording())
+
+    def axis_deg(rgba):  # the mask's principal axis, from +u towards +v, mod 180
+        m = cv2.moments((rgba[..., 3] >= 128).astype(np.float32))
+        return np.degrees(0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))
+
+    dataset = PairDataset(packed["shards"] / "test", S, canonical=True)
+    checked = 0
+    for index in range(len(dataset)):
+        theta = dataset.perturbations(index)[1].theta_deg
+        if abs((theta + 90) % 180 - 90) < 20:  # an axis is only defined mod 180: keep turns it can tell apart
+            continue
+        measured.clear()
+        dataset[index]
+        stored = decode_view(dataset.view_bytes(int(dataset.pairs["ref"][index])))
+        turned_by = (axis_deg(stored) - axis_deg(measured[1]) + 90) % 180 - 90  # counter-clockwise on screen
+        assert abs((turned_by - theta + 90) % 180 - 90) < 8.0, (index, theta, turned_by)  # small masks: a few deg
+        checked += 1
+    assert checked >= 3
+

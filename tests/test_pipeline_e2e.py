@@ -12,9 +12,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import trimesh
 import yaml
+
+from tests.dvc_stages import stage_argv
+from tests.tiny import TINY_SIZES
 
 pytestmark = pytest.mark.slow
 
@@ -25,9 +30,7 @@ TINY = {
     "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
     "split": {"test_categories": ["lamp"], "val_fraction": 0.5},
     "pack": {"train_pairs_per_object": 4, "eval_pairs_per_object": 3, "min_mask_px": 10},
-    "model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
-              "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2, "correspondence_depth": 1,
-              "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
+    "model": TINY_SIZES,  # params.yaml's model at the smallest size
     "train": {"epochs": 2, "batch_size": 4, "max_steps": 3, "warmup_steps": 0, "log_every_steps": 1},
 }
 
@@ -92,12 +95,30 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
     workdir, output = tiny_repo
     assert ran_stages(output) == STAGES
     report = json.loads((workdir / "metrics" / "eval.json").read_text())
-    assert set(report) == {"test", "val"}
+    breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
+    assert set(report) == {"test", "val"} == set(breakdown)
     for method in ("sacpose", "identity", "canonical", "sift"):
         summary = report["test"][method]
-        assert summary["pairs"] > 0 and 0 <= summary["mae_deg"] <= 180
-        assert list(summary["per_category"]) == ["lamp"]  # only the unseen category is tested
+        assert summary["pairs"] > 0
+        assert set(summary) == {"pairs", "mae_deg", "median_deg", "acc15", "acc30"}  # headline numbers only
+        assert list(breakdown["test"][method]["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
+    # every figure follows from the per-pair predictions, recomputed here with plain numpy
+    rows = pq.read_table(workdir / "metrics" / "predictions.parquet").to_pylist()
+    for split, methods in report.items():
+        for method, summary in methods.items():
+            mine = [r for r in rows if r["split"] == split and r["method"] == method]
+            dR_gt = np.array([r["dR_gt"] for r in mine]).reshape(-1, 3, 3)
+            dR_pred = np.array([r["dR_pred"] for r in mine]).reshape(-1, 3, 3)
+            cos = (np.einsum("pij,pij->p", dR_gt, dR_pred) - 1) / 2  # tr(A^T B) = sum of A * B
+            errors = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            assert np.allclose(errors, [r["error_deg"] for r in mine], atol=1e-6)
+            assert summary["pairs"] == len(mine)
+            assert np.isclose(summary["mae_deg"], errors.mean()) and np.isclose(summary["median_deg"], np.median(errors))
+            assert np.isclose(summary["acc30"], np.mean(errors < 30))
+            gt_angles = np.degrees(np.arccos(np.clip((np.trace(dR_gt, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+            if method == "identity":  # predicting no rotation errs by the ground-truth angle itself
+                assert np.allclose(errors, gt_angles, atol=1e-6)
 
     assert "sacpose" in dvc(workdir, "metrics", "show")
 
@@ -222,7 +243,7 @@ def _train(workdir: Path, kill_after_epoch: int | None = None) -> subprocess.Com
     import time
 
     import torch
-    command = [sys.executable, "-m", "pipeline.train"]
+    command = stage_argv("train", workdir)  # the train stage as dvc.yaml runs it
     if kill_after_epoch is None:
         return subprocess.run(command, cwd=workdir, env=_env(workdir), capture_output=True, text=True, timeout=600)
     process = subprocess.Popen(command, cwd=workdir, env=_env(workdir), stdout=subprocess.DEVNULL,
@@ -277,5 +298,6 @@ def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
     assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
     with (workdir / "render" / "camera.py").open("a") as handle:
         handle.write("\n# a change to the render library\n")
-    # render reruns; its views come out byte-identical, so DVC stops there
-    assert ran_stages(dvc(workdir, "repro")) == ["render"]
+    # render reruns, and meshes (views_release, which it can run, reads render.camera); their
+    # outputs come out byte-identical, so DVC stops there
+    assert ran_stages(dvc(workdir, "repro")) == ["meshes", "render"]

@@ -13,13 +13,11 @@ from render import RenderConfig, make_renderer
 from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting
 from sacpose.checkpoint import FORMAT_VERSION, load_model, save_model
-from sacpose.config import LossConfig, ModelConfig
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
+from tests.tiny import TINY_LOSS, TINY_MODEL, tiny_params_sections
 
-TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
-                   decoder_dim=16)
+TINY = TINY_MODEL
 
 
 def _camera(position, size=96):
@@ -39,11 +37,7 @@ def files(tmp_path_factory):
         cv2.imwrite(str(root / f"{name}_rgb.jpg"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(root / f"{name}_mask.png"), view.mask.astype(np.uint8) * 255)
     torch.manual_seed(0)
-    save_model(root / "model.pt", SACPose(TINY, LossConfig()),
-               {"model": {"image_size": 32, "embed_dim": 32, "depth": 1, "num_heads": 2, "interaction_depth": 1,
-                          "interaction_heads": 2, "keypoint_depth": 1, "keypoint_heads": 2,
-                          "correspondence_depth": 1, "correspondence_heads": 2, "n_kpt": 8, "decoder_dim": 16},
-                "loss": {}}, code_version="test")
+    save_model(root / "model.pt", SACPose(TINY, TINY_LOSS), tiny_params_sections(), code_version="test")
     return root, cameras[1].R @ cameras[0].R.T
 
 
@@ -124,21 +118,18 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
 
     root, _ = files
     torch.manual_seed(0)
-    model = SACPose(replace(TINY, canonical_inplane=True), LossConfig()).eval()
+    model = SACPose(replace(TINY, canonical_inplane=True), TINY_LOSS).eval()
     query, ref = read_rgba(root / "query.png"), read_rgba(root / "ref.png")
     base = predict(model, query, ref).dR
-    plain = SACPose(TINY, LossConfig()).eval()
-    plain_base = predict(plain, query, ref).dR
 
     def error(a, b):
         return float(angular_error_deg(torch.from_numpy(a), torch.from_numpy(b)))
 
-    errors, plain_errors = [], []
+    errors = []
     for theta in (35.0, -120.0, 170.0):
         turned = warp(ref, rotation_about(theta, (48.0, 48.0)), 96)  # about the principal point
         turn = fold_inplane(np.eye(3), theta)
         errors.append(error(turn @ base, predict(model, query, turned).dR))
-        plain_errors.append(error(turn @ plain_base, predict(plain, query, turned).dR))
-    # what is left is resampling the 32 px input twice instead of once
+    # what is left is resampling the 32 px input twice instead of once (a model without the
+    # canonical turn has no such guarantee, but no property says how far off it must be)
     assert max(errors) < 5.0, errors
-    assert min(plain_errors) > 20.0, plain_errors  # an untrained plain model has no such guarantee

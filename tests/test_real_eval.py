@@ -3,6 +3,7 @@ metrics/eval.json end to end on the project's own BOP and CO3D fixtures."""
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import replace
 import json
 from pathlib import Path
 
@@ -20,10 +21,10 @@ from pipeline.params import parse_params
 from pipeline.real_eval import (RealView, inplane_angle_deg, linemod_pairs, linemod_pairs_by_object,
                                 mean_over_groups, random_pairs, real_sections, zero_inplane)
 from sacpose.checkpoint import save_model
-from sacpose.config import LossConfig, ModelConfig
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
 from tests.real_fixtures import TRIM_TOP, rendered, rotation  # noqa: F401 - rendered is a fixture
+from tests.tiny import TINY_LOSS, TINY_MODEL
 
 
 def Rz(deg):
@@ -116,9 +117,7 @@ def test_mean_over_objects_averages_each_metric():
 
 # --- end to end ---------------------------------------------------------------------------------
 
-TINY = ModelConfig(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction_depth=1, interaction_heads=2,
-                   keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2, n_kpt=8,
-                   decoder_dim=16, canonical_inplane=True)
+TINY = replace(TINY_MODEL, canonical_inplane=True)  # the real-image path turns photos canonically
 
 
 @pytest.fixture(scope="module")
@@ -128,26 +127,31 @@ def scored(rendered, tmp_path_factory):
     export_bop(rendered["views"], base / "lm")
     export_co3d(rendered["views"], base / "co3d", trim_top=TRIM_TOP)
     torch.manual_seed(0)
-    model = SACPose(TINY, LossConfig()).eval()
+    model = SACPose(TINY, TINY_LOSS).eval()
     params = parse_params({
         "model": to_mapping(TINY), "train": {"batch_size": 8, "device": "cpu"},
         "evaluate": {"linemod": {"root": str(base / "lm"), "objects": ["1", "2", "3"], "pairs_per_object": 6},
                      "co3d": {"root": str(base / "co3d"), "categories": ["car", "mug"], "pairs_per_sequence": 5}}})
-    save_model(base / "sacpose.pt", model, {"model": to_mapping(TINY), "loss": to_mapping(LossConfig())})
+    save_model(base / "sacpose.pt", model, {"model": to_mapping(TINY), "loss": to_mapping(TINY_LOSS)})
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(base)
-        report = evaluate.run(params, base / "sacpose.pt")
+        report = evaluate.run(params, evaluate.EvaluatePaths(
+            shards=base / "data" / "shards", model=base / "sacpose.pt", metrics=base / "metrics" / "eval.json",
+            breakdown=base / "metrics" / "eval_breakdown.json", predictions=base / "metrics" / "predictions.parquet",
+            plots=base / "metrics" / "plots"))
     return {**rendered, "base": base, "report": report, "model": model, "params": params,
             "eval": json.loads((base / "metrics" / "eval.json").read_text()),
+            "breakdown": json.loads((base / "metrics" / "eval_breakdown.json").read_text()),
             "rows": pq.read_table(base / "metrics" / "predictions.parquet").to_pylist()}
 
 
 def test_linemod_section_has_per_object_rows_and_their_mean(scored):
-    section = scored["eval"]["linemod"]
-    assert list(section) == ["protocol", "sacpose", "identity", "canonical", "sift"]
-    assert section["protocol"]["pairs"] == 18 and section["protocol"]["average"].startswith("per object")
+    section, breakdown = scored["eval"]["linemod"], scored["breakdown"]["linemod"]
+    assert list(section) == ["sacpose", "identity", "canonical", "sift"]  # eval.json: the headline numbers only
+    assert all(set(s) == {"pairs", "mae_deg", "median_deg", "acc15", "acc30"} for s in section.values())
+    assert breakdown["protocol"]["pairs"] == 18 and breakdown["protocol"]["average"].startswith("per object")
     for method in ("sacpose", "identity", "canonical", "sift"):
-        objects = section[method]["per_object"]
+        objects = breakdown[method]["per_object"]
         assert sorted(objects) == ["obj_000001", "obj_000002", "obj_000003"]
         assert all(o["pairs"] == 6 for o in objects.values())
         for key in ("mae_deg", "median_deg", "acc15", "acc30"):
@@ -190,10 +194,10 @@ def test_model_rows_are_what_predict_says_on_the_same_photos(scored):
 
 
 def test_co3d_section_scores_all_pairs_per_category(scored):
-    section = scored["eval"]["co3d"]
-    assert section["protocol"]["pairs"] == 10 and section["protocol"]["skipped"] == {}
+    section, breakdown = scored["eval"]["co3d"], scored["breakdown"]["co3d"]
+    assert breakdown["protocol"]["pairs"] == 10 and breakdown["protocol"]["skipped"] == {}
     for method in ("sacpose", "identity", "canonical", "sift"):
-        assert sorted(section[method]["per_category"]) == ["car", "mug"]
+        assert sorted(breakdown[method]["per_category"]) == ["car", "mug"]
         assert section[method]["pairs"] == 10
     rows = [r for r in scored["rows"] if r["split"] == "co3d" and r["method"] == "identity"]
     assert section["identity"]["mae_deg"] == pytest.approx(np.mean([r["gt_angle_deg"] for r in rows]))
@@ -275,8 +279,7 @@ def test_a_large_object_is_stored_downscaled_with_its_intrinsics(tmp_path):
 
 def test_the_report_page_shows_both_sections(scored, tmp_path, monkeypatch):
     from pipeline import report
-    monkeypatch.setattr(report, "REPORTS", tmp_path)
-    page = report.write_page(scored["eval"], {}).read_text()
+    page = report.write_page(scored["eval"], scored["breakdown"], {}, tmp_path).read_text()
     section = scored["eval"]["linemod"]
     assert '<table id="linemod">' in page and '<table id="co3d">' in page
     assert "obj_000002<br>" in page and "SAC-Pose (paper)</td>" in page and "27.2 / 76.2 / 41.8" in page
