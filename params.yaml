@@ -5,8 +5,8 @@
 meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/<object>, or a CSV manifest
   source: procedural
   seed: 0
-  objects_per_category: 20
-  assemblies: 0  # random part assemblies (category "assembly") added for training diversity
+  objects_per_category: 60  # 20 before: a model that fits its training pairs now generalises better from more objects (docs/probes.md)
+  assemblies: 300  # random part assemblies (category "assembly") added for training diversity
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -53,7 +53,7 @@ pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 48
+  train_pairs_per_object: 12  # 756 training objects x 12: about the pairs per epoch of 162 x 48 before
   eval_pairs_per_object: 12
   shard_mb: 64.0
   image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
@@ -106,7 +106,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 12
+  epochs: 10  # 5670 steps of 16 pairs, the step count of the previous default
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.0003

@@ -190,14 +190,18 @@ def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
 
 def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     """Generate the embedded set as GLB files under ``out_dir``; one index row per object."""
-    categories = config.categories or tuple(sorted(procedural.CATEGORIES))
-    unknown = sorted(set(categories) - set(procedural.CATEGORIES))
+    # An empty list means every category and every extra family (the assemblies); a list names
+    # what to build, an extra family among them.
+    wanted = set(config.categories)
+    unknown = sorted(wanted - set(procedural.CATEGORIES) - set(procedural.EXTRA_FAMILIES))
     if unknown:
         raise MeshSetError(f"meshes.categories: unknown procedural categories {', '.join(unknown)}; "
-                           f"available: {', '.join(sorted(procedural.CATEGORIES))}")
+                           f"available: {', '.join(sorted({**procedural.CATEGORIES, **procedural.EXTRA_FAMILIES}))}")
+    categories = sorted(wanted - set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.CATEGORIES)
+    families = sorted(wanted & set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.EXTRA_FAMILIES)
     rows = []
-    jobs = [(c, i) for c in sorted(categories) for i in range(config.objects_per_category)]
-    jobs += [(family, i) for family in procedural.EXTRA_FAMILIES for i in range(config.assemblies)]
+    jobs = [(c, i) for c in categories for i in range(config.objects_per_category)]
+    jobs += [(family, i) for family in families for i in range(config.assemblies)]
     for category, i in tqdm(jobs, desc="meshes", unit="obj", disable=None):
         object_id = f"{category}_{i:04d}"
         mesh = procedural.make_object(category, config.seed, object_id)

@@ -31,10 +31,11 @@ class MeshesConfig:
     # with columns object_id,category,path. Relative paths resolve from the working directory.
     source: str = "procedural"
     seed: int = field(default=0, metadata={"min": 0})
-    objects_per_category: int = field(default=20, metadata={"min": 1, "max": 100_000})
+    objects_per_category: int = field(default=60, metadata={"min": 1, "max": 100_000})
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
-    assemblies: int = field(default=0, metadata={"min": 0, "max": 1_000_000})
+    # Built when `categories` is empty or names "assembly".
+    assemblies: int = field(default=300, metadata={"min": 0, "max": 1_000_000})
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
@@ -66,7 +67,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=48, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=12, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})

@@ -104,30 +104,35 @@ def _run_stage(workdir, repo_root, params_text):
 
 
 def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
-    params = "meshes:\n  objects_per_category: 3\n  seed: 1\n"
+    params = "meshes:\n  objects_per_category: 3\n  assemblies: 2\n  seed: 1\n"
     outputs = []
     for name in ("a", "b"):
         workdir = tmp_path / name
         workdir.mkdir()
         result = _run_stage(workdir, repo_root, params)
-        assert "0 of 36 objects rejected" in result.stderr
+        assert "0 of 38 objects rejected" in result.stderr
         files = sorted(p.relative_to(workdir) for p in (workdir / "data" / "meshes").rglob("*") if p.is_file())
         outputs.append({f: (workdir / f).read_bytes() for f in files})
     assert outputs[0].keys() == outputs[1].keys()
     assert all(outputs[0][f] == outputs[1][f] for f in outputs[0]), "same params must give the same bytes"
     table = pq.read_table(tmp_path / "a" / "data" / "meshes" / "index.parquet")
     categories = table.column("category").to_pylist()
-    assert len(set(categories)) == len(procedural.CATEGORIES)
-    assert all(categories.count(c) == 3 for c in set(categories))
+    assert set(categories) == set(procedural.CATEGORIES) | {"assembly"}
+    assert all(categories.count(c) == 3 for c in procedural.CATEGORIES) and categories.count("assembly") == 2
 
 
 def test_assemblies_are_added_on_request_and_vary(tmp_path):
     from pipeline.meshsets import build_procedural
     from pipeline.params import MeshesConfig
-    rows = build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1, assemblies=3), tmp_path)
+    rows = build_procedural(MeshesConfig(categories=("mug", "assembly"), objects_per_category=1, assemblies=3),
+                            tmp_path)
     assemblies = [r for r in rows if r["category"] == "assembly"]
     assert len(assemblies) == 3 and len(rows) == 4
     meshes = [trimesh.load(r["mesh_path"], force="mesh") for r in assemblies]
     assert all(np.isclose(m.extents.max(), 1.0, atol=1e-3) for m in meshes)  # normalised like every family
     assert len({len(m.faces) for m in meshes}) == 3  # different part layouts
-    assert build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1), tmp_path / "none")[0]["category"] == "mug"
+    # a category list without "assembly" builds none; an empty list (every category) builds them too
+    assert [r["category"] for r in build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1,
+                                                                 assemblies=3), tmp_path / "none")] == ["mug"]
+    assert sum(r["category"] == "assembly" for r in build_procedural(
+        MeshesConfig(objects_per_category=1, assemblies=2), tmp_path / "all")) == 2
