@@ -5,10 +5,12 @@ EGL), so by default :class:`BlenderRenderer` runs it in a child process it owns 
 to it through a pipe; a process that is itself a dedicated render worker can pass
 ``isolate=False`` and host ``bpy`` directly.
 
-Per view Blender writes an uncompressed multi-part OpenEXR to a private tmpfs folder
-(``bpy`` in background mode never fills the Viewer node or the Render Result pixels), and
-:func:`read_exr` reads the float pixels back: linear RGBA premultiplied by alpha (the
-object over black), alpha (transparent film: the mask is alpha > 0.5) and the Z pass.
+Per view Blender writes a multilayer OpenEXR (one part per pass, uncompressed: it only
+lives in a private tmpfs folder) because ``bpy`` in background mode never fills the Viewer
+node or the Render Result pixels, and :func:`read_exr` reads the float pixels back with
+the Academy Software Foundation's ``OpenEXR`` bindings (any compression they support):
+linear RGBA premultiplied by alpha (the object over black), alpha (transparent film: the
+mask is alpha > 0.5) and the Z pass.
 RGB is encoded to sRGB here, so no Blender PNG (with its per-run metadata stamps) is
 ever stored; what leaves this module is pixels.
 
@@ -28,7 +30,6 @@ import logging
 import multiprocessing as mp
 import os
 import shutil
-import struct
 import tempfile
 import time
 import traceback
@@ -36,6 +37,7 @@ from collections import defaultdict
 from typing import Sequence
 
 import numpy as np
+import OpenEXR
 import trimesh
 
 from render.base import MeshData, View, check_cameras, mesh_data
@@ -52,81 +54,35 @@ CLIP_START, CLIP_END = 0.05, 100.0
 
 # --- pixels -------------------------------------------------------------------------------
 
-_EXR_TYPES = {0: np.uint32, 1: np.float16, 2: np.float32}
+EXR_MAGIC = b"\x76\x2f\x31\x01"
 
 
 def read_exr(path: str) -> dict[str, np.ndarray]:
-    """Channels of an uncompressed scanline OpenEXR (single- or multi-part) as (H, W) float32.
+    """Every channel of every part of an OpenEXR file as (H, W) float32, through ``OpenEXR``.
 
-    Keys are the channel names (Blender: ``ViewLayer.Combined.R``, ``ViewLayer.Depth.Z``).
-    Row 0 is the top of the image. Only ``compression: NONE`` is supported (what
-    :class:`BpyScene` writes); anything else raises ValueError.
+    Keys are the full channel names (Blender: ``ViewLayer.Combined.R``, ``ViewLayer.Depth.Z``).
+    Row 0 is the top of the image. Any compression the library reads is accepted. A file
+    that is not OpenEXR, or whose pixels cannot all be read, raises ValueError naming it.
     """
     with open(path, "rb") as handle:
-        data = handle.read()
-    if data[:4] != b"\x76\x2f\x31\x01":
-        raise ValueError(f"{path}: not an OpenEXR file")
-    flags = struct.unpack_from("<I", data, 4)[0]
-    multipart, pos = bool(flags & 0x1000), 8
-    headers = []
-    while True:
-        header = {}
-        while data[pos] != 0:
-            end = data.index(b"\0", pos)
-            name = data[pos:end].decode()
-            end_type = data.index(b"\0", end + 1)
-            kind = data[end + 1:end_type].decode()
-            (size,) = struct.unpack_from("<i", data, end_type + 1)
-            value = data[end_type + 5:end_type + 5 + size]
-            pos = end_type + 5 + size
-            if kind == "chlist":
-                channels, cpos = [], 0
-                while value[cpos] != 0:
-                    cend = value.index(b"\0", cpos)
-                    (pixel_type,) = struct.unpack_from("<i", value, cend + 1)
-                    channels.append((value[cpos:cend].decode(), pixel_type))
-                    cpos = cend + 17
-                header["channels"] = channels
-            elif kind == "box2i":
-                header[name] = struct.unpack("<4i", value)
-            elif kind == "compression":
-                header[name] = value[0]
-            elif kind == "int":
-                header[name] = struct.unpack("<i", value)[0]
-        pos += 1
-        headers.append(header)
-        if not multipart or data[pos] == 0:
-            break
-    if multipart:
-        pos += 1
-    tables = []
-    for header in headers:
-        if header.get("compression", 0) != 0:
-            raise ValueError(f"{path}: compressed OpenEXR (code {header['compression']}) is not supported")
-        x0, y0, x1, y1 = header["dataWindow"]
-        height = y1 - y0 + 1
-        count = header.get("chunkCount", height)
-        tables.append(np.frombuffer(data, dtype="<u8", count=count, offset=pos))
-        pos += 8 * count
+        if handle.read(4) != EXR_MAGIC:
+            raise ValueError(f"{path}: not an OpenEXR file")
+    try:
+        # The headers first: on a damaged chunk the pixel read prints a warning and drops
+        # the part (a truncated Depth part would go missing), so what it returns is checked.
+        expected = [(part.name(), sorted(channel.name for channel in part.header["channels"]))
+                    for part in OpenEXR.File(path, header_only=True).parts]
+        # One thread: render workers are already one process per core.
+        parts = OpenEXR.File(path, separate_channels=True, num_threads=1).parts
+    except RuntimeError as error:
+        raise ValueError(f"{path}: cannot read OpenEXR: {error}") from error
+    found = [(part.name(), sorted(part.channels)) for part in parts]
+    if found != expected:
+        raise ValueError(f"{path}: OpenEXR pixels incomplete: read {found}, header lists {expected}")
     out: dict[str, np.ndarray] = {}
-    for header, table in zip(headers, tables):
-        x0, y0, x1, y1 = header["dataWindow"]
-        width, height = x1 - x0 + 1, y1 - y0 + 1
-        channels = header["channels"]
-        prefix = [("part", "<i4")] if multipart else []
-        # One chunk = [part,] y, byte count, then each channel's scanline (channels sorted by name).
-        chunk = np.dtype(prefix + [("y", "<i4"), ("size", "<i4")] +
-                         [(f"c{i}", np.dtype(_EXR_TYPES[t]).newbyteorder("<"), (width,))
-                          for i, (_, t) in enumerate(channels)])
-        offsets = table.astype(np.int64)
-        if len(offsets) != height or np.any(np.diff(offsets) != chunk.itemsize):
-            raise ValueError(f"{path}: scanline layout other than one line per chunk, in order")
-        lines = np.frombuffer(data, dtype=chunk, count=height, offset=int(offsets[0]))
-        rows = lines["y"] - y0
-        for i, (name, _) in enumerate(channels):
-            plane = np.empty((height, width), np.float32)
-            plane[rows] = lines[f"c{i}"]
-            out[name] = plane
+    for part in parts:
+        for name, channel in part.channels.items():
+            out[name] = np.asarray(channel.pixels).astype(np.float32, copy=False)
     return out
 
 
