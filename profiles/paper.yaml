@@ -7,6 +7,7 @@
 
 meshes:
   objects_per_category: 200  # a larger set for a GPU run
+  assemblies: 0  # the paper trains on real categories only (the CPU default adds 300 random assemblies)
 
 render:
   backend: blender
