@@ -191,18 +191,7 @@ stages:
       - pipeline/real_eval.py
       - pipeline/bop.py
       - pipeline/co3d.py
-      # ...whose modules also hold the BOP / CO3D writers of rendered views, hence the render stack
-      - pipeline/executors.py
-      - pipeline/mesh_index.py
-      - pipeline/meshsets.py
-      - pipeline/objaverse.py
-      - pipeline/procedural.py
-      - pipeline/render_run.py
-      - pipeline/render_units.py
-      - pipeline/splits.py
-      - pipeline/views.py
-      - pipeline/views_release.py
-      - render
+      - pipeline/splits.py  # stable_int: each object's pair seed
       - pipeline/shards.py
       - sacpose
     params:

@@ -1,6 +1,7 @@
-"""BOP-format datasets (LINEMOD as ``lm``, LM-O, YCB-V, T-LESS): a reader, and a writer of the render's views.
+"""BOP-format datasets (LINEMOD as ``lm``, LM-O, YCB-V, T-LESS): the reader.
 
-    python -m pipeline.bop --views data/views --out /tmp/bop_fixture [--meshes data/meshes/index.parquet]
+(The writer of the render's views as BOP is ``pipeline.real_export``: the evaluation reads
+photos without depending on the render stack.)
 
 Layout (protocol.md, "Data formats and protocols")::
 
@@ -16,29 +17,18 @@ is the project's world-to-camera R with the world = the model frame. The reader 
 about what the evaluation needs (a missing annotation file, a K that is not invertible, a
 rotation that is not one: :class:`BopError` naming the file) and counts what it can do
 without (an instance whose image or mask file is missing is skipped, counted and logged).
-
-The writer exports the render stage's views (any backend) of one object per scene, the
-object at the origin, so the project's own renders are a BOP fixture with known poses.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Mapping
+from typing import Iterable
 
-import cv2
 import numpy as np
 
-from pipeline.files import write_atomic
-from pipeline.views import decode_mask, encode_png, read_views
-
-if TYPE_CHECKING:
-    import trimesh
 
 log = logging.getLogger("pipeline.bop")
 
@@ -216,96 +206,3 @@ def read_bop(root: str | Path, split: str = "test", obj_ids: Iterable[int] | Non
             raise BopError(f"{split_dir}: object {obj_id} has no usable image in any "
                            f"scene_gt.json{skips}; objects annotated: {', '.join(map(str, sorted(seen))) or 'none'}")
     return result
-
-
-# --- writing: the render's views as a BOP dataset --------------------------------------------
-
-def _mask_box(mask: np.ndarray) -> list[int]:
-    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
-    return [int(x), int(y), int(w), int(h)]
-
-
-def export_bop(views_dir: Path, root: Path, obj_ids: Mapping[str, int] | None = None, split: str = "test",
-               meshes: Mapping[str, "trimesh.Trimesh"] | None = None) -> dict[str, int]:
-    """Write the views of ``views_dir`` (the render stage's output) as ``root/split/<obj_id>/``; {object_id: obj_id}.
-
-    One scene per object (as BOP's lm), image id = view number, one instance per image (the
-    object at the origin, so ``cam_R_m2c`` is the view's R and ``cam_t_m2c = -R C`` in mm).
-    Nothing occludes the object: ``mask_visib`` = ``mask`` = the render's mask, ``bbox_obj`` =
-    ``bbox_visib`` = its box (a box that leaves the image is clipped to it, unlike BOP's). ``obj_ids``
-    defaults to 1, 2, ... in object-id order; ``meshes`` (object_id -> the normalised mesh the
-    render drew, ``pipeline.meshsets.load_normalized_mesh``) adds
-    ``models/obj_NNNNNN.ply`` in mm and ``models_info.json``.
-    """
-    table = read_views(Path(views_dir))
-    records = table.select(["object_id", "view", "rgb_png", "mask_png", "depth_png", "R", "K", "cam_pos"]).to_pylist()
-    objects = sorted({r["object_id"] for r in records})
-    obj_ids = dict(obj_ids) if obj_ids is not None else {o: i + 1 for i, o in enumerate(objects)}
-    scenes: dict[str, dict[str, dict]] = {}
-    for r in records:
-        scene_dir = Path(root) / split / f"{obj_ids[r['object_id']]:06d}"
-        doc = scenes.setdefault(str(scene_dir), {"scene_camera": {}, "scene_gt": {}, "scene_gt_info": {}})
-        for sub in ("rgb", "mask", "mask_visib", "depth"):
-            (scene_dir / sub).mkdir(parents=True, exist_ok=True)
-        key, name = str(r["view"]), f"{r['view']:06d}"
-        mask = decode_mask(r["mask_png"])
-        mask_png = encode_png(mask.astype(np.uint8) * 255, 1)  # BOP masks: 8-bit 0 / 255
-        write_atomic(scene_dir / "rgb" / f"{name}.png", r["rgb_png"])
-        write_atomic(scene_dir / "mask" / f"{name}_000000.png", mask_png)
-        write_atomic(scene_dir / "mask_visib" / f"{name}_000000.png", mask_png)
-        if r["depth_png"]:  # uint16 mm at 1000 per unit (pipeline.shards.DEPTH_SCALE): depth_scale 1
-            write_atomic(scene_dir / "depth" / f"{name}.png", r["depth_png"])
-        R = np.asarray(r["R"], dtype=np.float64).reshape(3, 3)
-        t = -R @ np.asarray(r["cam_pos"], dtype=np.float64) * MM_PER_UNIT
-        box, area = _mask_box(mask), int(mask.sum())
-        doc["scene_camera"][key] = {"cam_K": list(map(float, r["K"])), "depth_scale": 1.0}
-        doc["scene_gt"][key] = [{"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t.tolist(),
-                                 "obj_id": obj_ids[r["object_id"]]}]
-        doc["scene_gt_info"][key] = [{"bbox_obj": box, "bbox_visib": box, "px_count_all": area,
-                                      "px_count_visib": area, "px_count_valid": area, "visib_fract": 1.0}]
-    for scene_dir, doc in scenes.items():
-        for name, content in doc.items():
-            write_atomic(Path(scene_dir) / f"{name}.json", json.dumps(content, indent=1) + "\n")
-    if meshes:
-        _export_models(Path(root) / "models", {obj_ids[o]: p for o, p in meshes.items() if o in obj_ids})
-    return obj_ids
-
-
-def _export_models(models_dir: Path, meshes: Mapping[int, "trimesh.Trimesh"]) -> None:
-    models_dir.mkdir(parents=True, exist_ok=True)
-    info = {}
-    for obj_id, mesh in sorted(meshes.items()):
-        mesh = mesh.copy()
-        mesh.apply_scale(MM_PER_UNIT)
-        mesh.export(models_dir / f"obj_{obj_id:06d}.ply")
-        lo, hi = mesh.bounds
-        hull = np.asarray(mesh.convex_hull.vertices)  # the farthest two vertices lie on the hull
-        diameter = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
-        info[str(obj_id)] = {"diameter": diameter, **{f"min_{a}": float(v) for a, v in zip("xyz", lo)},
-                             **{f"size_{a}": float(v) for a, v in zip("xyz", hi - lo)}}
-    write_atomic(models_dir / "models_info.json", json.dumps(info, indent=1) + "\n")
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Write the render stage's views as a BOP-format dataset.")
-    parser.add_argument("--views", type=Path, default=Path("data/views"), help="render output folder")
-    parser.add_argument("--out", type=Path, required=True, help="BOP dataset folder to write")
-    parser.add_argument("--split", default="test")
-    parser.add_argument("--meshes", type=Path, help="mesh index (data/meshes/index.parquet): also write models/")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    meshes = None
-    if args.meshes is not None:
-        import pyarrow.parquet as pq
-
-        from pipeline.meshsets import load_normalized_mesh
-        rows = pq.read_table(args.meshes, columns=["object_id", "mesh_path", "transform", "status"]).to_pylist()
-        meshes = {r["object_id"]: load_normalized_mesh(r["mesh_path"], r["transform"]) for r in rows
-                  if r["status"] == "ok"}
-    ids = export_bop(args.views, args.out, split=args.split, meshes=meshes)
-    log.info("wrote %d objects to %s/%s", len(ids), args.out, args.split)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

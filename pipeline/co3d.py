@@ -1,6 +1,6 @@
-"""CO3D v2: a reader of its annotations with PyTorch3D's camera convention converted, and a fixture writer.
+"""CO3D v2: a reader of its annotations with PyTorch3D's camera convention converted.
 
-    python -m pipeline.co3d --views data/views --out /tmp/co3d_fixture
+(The fixture writer is ``pipeline.real_export``.)
 
 Layout::
 
@@ -19,24 +19,20 @@ The project's camera (OpenCV, column vectors ``x = R x_world + t``, x right, y d
 
 which is PyTorch3D's own ``opencv_from_cameras_projection``; its image centre (W/2, H/2) is
 this project's continuous-pixel convention too. :func:`pytorch3d_from_opencv` is the inverse,
-used by the fixture writer, and ``tests/test_co3d.py`` checks the round trip on renders.
+used by the fixture writer (``pipeline.real_export``), and ``tests/test_co3d.py`` checks the round trip on renders.
 """
 from __future__ import annotations
 
-import argparse
 import gzip
 import json
 import logging
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from pipeline.files import write_atomic
 from pipeline.real_eval import RealDataError, RealView, unit_rng
-from pipeline.views import decode_mask, decode_rgb, encode_png, read_views
 
 log = logging.getLogger("pipeline.co3d")
 P3D_TO_CV = np.diag([-1.0, -1.0, 1.0])  # PyTorch3D view axes (x left, y up) -> OpenCV (x right, y down)
@@ -157,67 +153,3 @@ def read_co3d(root: str | Path, categories: Sequence[str], sequences_per_categor
     if not views:
         raise RealDataError(f"{root}: no usable frame in categories {', '.join(categories)} ({dict(skipped)} skipped)")
     return views, {"sequences": sequences, "frames": len(views), "skipped": dict(sorted(skipped.items()))}
-
-
-# --- writing: the render's views as a CO3D-format fixture -------------------------------------
-
-def export_co3d(views_dir: Path, root: Path, trim_top: int = 0) -> dict[str, list[str]]:
-    """Write the views of ``views_dir`` as CO3D v2: one sequence per object, its category the view's; {category: sequences}.
-
-    Cameras go through :func:`pytorch3d_from_opencv` (``ndc_isotropic``). ``trim_top`` cuts
-    that many rows off the top of every image (K's cy moves up with it), so the fixture's
-    photos are not square and the principal point is off centre, as in a real video.
-    Images are PNG (lossless, so the fixture is exact); real CO3D frames are JPEG.
-    """
-    table = read_views(Path(views_dir))
-    records = table.select(["object_id", "category", "view", "rgb_png", "mask_png", "R", "K", "cam_pos"]).to_pylist()
-    frames, sequences = defaultdict(list), defaultdict(list)
-    for r in records:
-        category, sequence = r["category"], r["object_id"]
-        rgb, mask = decode_rgb(r["rgb_png"])[trim_top:], decode_mask(r["mask_png"])[trim_top:]
-        K = np.asarray(r["K"], dtype=np.float64).reshape(3, 3).copy()
-        K[1, 2] -= trim_top
-        R = np.asarray(r["R"], dtype=np.float64).reshape(3, 3)
-        R_p3d, T_p3d, focal, principal = pytorch3d_from_opencv(R, -R @ np.asarray(r["cam_pos"]), K, mask.shape)
-        image_path = f"{category}/{sequence}/images/frame{r['view']:06d}.png"
-        mask_path = f"{category}/{sequence}/masks/frame{r['view']:06d}.png"
-        for path, data in ((image_path, encode_png(np.ascontiguousarray(rgb[..., ::-1]), 1)),
-                           (mask_path, encode_png(mask.astype(np.uint8) * 255, 1))):
-            (Path(root) / path).parent.mkdir(parents=True, exist_ok=True)
-            write_atomic(Path(root) / path, data)
-        frames[category].append({
-            "sequence_name": sequence, "frame_number": int(r["view"]), "frame_timestamp": float(r["view"]),
-            "image": {"path": image_path, "size": [int(mask.shape[0]), int(mask.shape[1])]},
-            "mask": {"path": mask_path, "mass": float(mask.sum())}, "depth": None,
-            "viewpoint": {"R": R_p3d.tolist(), "T": T_p3d.tolist(), "focal_length": focal.tolist(),
-                          "principal_point": principal.tolist(), "intrinsics_format": "ndc_isotropic"},
-            "meta": {}})
-        if sequence not in sequences[category]:
-            sequences[category].append(sequence)
-    for category, entries in frames.items():
-        write_jgz(Path(root) / category / "frame_annotations.jgz", entries)
-        write_jgz(Path(root) / category / "sequence_annotations.jgz",
-                  [{"sequence_name": s, "category": category, "video": None, "point_cloud": None,
-                    "viewpoint_quality_score": 1.0} for s in sorted(sequences[category])])
-    return {c: sorted(s) for c, s in sorted(sequences.items())}
-
-
-def write_jgz(path: Path, data: list) -> None:
-    """gzip JSON without a timestamp in the header (mtime=0): the same annotations give the same bytes."""
-    write_atomic(path, gzip.compress(json.dumps(data).encode(), mtime=0))
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Write the render stage's views as a CO3D v2 fixture.")
-    parser.add_argument("--views", type=Path, default=Path("data/views"), help="render output folder")
-    parser.add_argument("--out", type=Path, required=True, help="CO3D root to write")
-    parser.add_argument("--trim-top", type=int, default=0, help="rows cut off the top (non-square photos)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    written = export_co3d(args.views, args.out, args.trim_top)
-    log.info("wrote %s", ", ".join(f"{c}: {len(s)} sequences" for c, s in written.items()))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

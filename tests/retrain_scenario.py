@@ -33,6 +33,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT))  # test_pipeline_e2e imports tests.dvc_stages, as pytest's rootdir gives it
 from test_pipeline_e2e import TINY, _tiny_params, copy_repository  # noqa: E402
 
 USER = "sacpose-ci"

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.bop import BopError, export_bop, object_label, object_name, read_bop, resolve_object_ids
+from pipeline.bop import BopError, object_label, object_name, read_bop, resolve_object_ids
+from pipeline.real_export import export_bop
 from tests.real_fixtures import intrinsics, rendered, rotation  # noqa: F401 - rendered is a fixture
 
 

@@ -10,7 +10,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.co3d import export_co3d, opencv_from_pytorch3d, pytorch3d_from_opencv, read_co3d
+from pipeline.co3d import opencv_from_pytorch3d, pytorch3d_from_opencv, read_co3d
+from pipeline.real_export import export_co3d
 from pipeline.real_eval import RealDataError
 from tests.real_fixtures import CATEGORIES, TRIM_TOP, intrinsics, rendered, rotation  # noqa: F401
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.bop import export_bop
+from pipeline.real_export import export_bop
 from pipeline.config import to_mapping
 from pipeline.finetune import finetune
 from pipeline.params import parse_params

@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from pipeline import evaluate
-from pipeline.bop import export_bop
-from pipeline.co3d import export_co3d
+from pipeline.real_export import export_bop
+from pipeline.real_export import export_co3d
 from pipeline.config import to_mapping
 from pipeline.params import parse_params
 from pipeline.real_eval import (RealView, inplane_angle_deg, linemod_pairs, linemod_pairs_by_object,
