@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 12
+  epochs: 10
   batch_size: 16
   optimizer: adamw
   lr: 0.0003
