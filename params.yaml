@@ -87,13 +87,14 @@ model:
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
   svd_gradient_floor: 0.05  # floor of the singular-value sums in the wSVD gradient (1e-6: none to speak of)
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
+  match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   match_tau: 0.05  # temperature of the cosine match logits (points=match)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
-  rec_weight: 1.0  # weight of L_rec (reconstruction, per image)
+  rec_weight: 0.0  # weight of L_rec (reconstruction, per image); 0 skips the decoder (28 % of a CPU step, level accuracy: docs/probes.md)
   rot_weight: 2.0  # weight of L_rot (L1 on 6D)
   mask_weight: 10.0  # weight of L_mask (BCE); 0 = ablation without mask loss
   alpha: 0.3  # confidence regulariser alpha in c e - alpha log c
@@ -101,12 +102,12 @@ loss:
   rec_perceptual_weight: 1.0  # lambda_2: VGG19 perceptual term inside L_rec
   vgg_weights: null  # local VGG19 state dict (torchvision key names); None = no perceptual term
   geometry_weight: 10.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
-  match_weight: 5.0  # L_match: cross-entropy of the match logits against the rendered correspondences (points=match)
+  match_weight: 10.0  # L_match (x2 the previous 5: matching is what limits the model, docs/probes.md): cross-entropy of the match logits against the rendered correspondences (points=match)
   match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
 
 train:
   seed: 0
-  epochs: 10  # 5670 steps of 16 pairs, the step count of the previous default
+  epochs: 14  # 7938 steps of 16 pairs: about 20 min on 2 cores (a step costs 0.95x the previous default's 5670)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.0003

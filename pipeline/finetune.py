@@ -58,7 +58,7 @@ def finetune(params: Params, root: str, objects: tuple[str, ...], init: Path, ou
                              workers=params.train.workers, seed=params.train.seed, rank=0, world_size=1,
                              inplane_p=params.train.augment_inplane_p, background_p=background_p,
                              canonical=model.cfg.canonical_inplane,
-                             points_grid=model.cfg.grid_size if model.loss_cfg.geometry_weight > 0 else 0)
+                             points_grid=model.cfg.points_grid if model.loss_cfg.geometry_weight > 0 else 0)
         model = train(model, loader, params.train, Path(tmp) / "last.pt", "finetune")
     save_model(out, model, meta.get("params") or {}, finetuned_from=str(init),
                finetune={"root": str(root), "objects": list(objects), "pairs": manifest["counts"]["pairs"],

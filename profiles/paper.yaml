@@ -37,8 +37,10 @@ model:
   svd_gradient_floor: 1.0e-06  # the paper's plain SVD gradient
   points: ray  # the paper's x^Q = normalise([x, y, pseudo-depth])
   keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)
+  match_grid: 0  # correspondences between the keypoints themselves (the CPU default matches on the stem's finer map)
 
 loss:
+  rec_weight: 1.0  # the paper's L_rec (the CPU default drops it)
   geometry_weight: 0.0  # not in the paper
   match_weight: 0.0  # not in the paper
 

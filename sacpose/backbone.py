@@ -34,8 +34,8 @@ class PatchEmbed(nn.Module):
         super().__init__()
         self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
-        return self.proj(img).flatten(2).transpose(1, 2)  # (B, N, C)
+    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, None]:
+        return self.proj(img).flatten(2).transpose(1, 2), None  # (B, N, C); no finer map
 
 
 class ConvPatchEmbed(nn.Module):
@@ -58,16 +58,24 @@ class ConvPatchEmbed(nn.Module):
         self.stem = nn.Sequential(*layers)
         self.proj = nn.Conv2d(width_in, dim, 1)
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.stem(img)).flatten(2).transpose(1, 2)  # (B, N, C)
+        self.widths = widths
+
+    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """-> tokens (B, N, C) and the stem's output at keep_size x keep_size (None when 0)."""
+        x, kept = img, None
+        for layer in self.stem:
+            x = layer(x)
+            if keep_size and x.shape[-1] == keep_size:
+                kept = x  # ends as the last layer's output at that size: the stage's
+        return self.proj(x).flatten(2).transpose(1, 2), kept
 
 
 class ViTBackbone(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.image_size, self.grid = cfg.image_size, cfg.grid_size
-        stem = ConvPatchEmbed if cfg.patch_embed == "conv" else PatchEmbed
-        self.patch_embed = stem(cfg.patch_size, cfg.embed_dim)
+        self.patch_embed = (ConvPatchEmbed(cfg.patch_size, cfg.embed_dim) if cfg.patch_embed == "conv"
+                            else PatchEmbed(cfg.patch_size, cfg.embed_dim))
         self.enc_blocks = nn.ModuleList(
             [Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
         self.enc_norm = layer_norm(cfg.embed_dim)
@@ -76,16 +84,22 @@ class ViTBackbone(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
-        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C)."""
+    def stem_width(self, size: int) -> int:
+        """Channels of the conv stem's map at size x size."""
+        return self.patch_embed.widths[(self.image_size // size).bit_length() - 2]
+
+    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and, for keep_size > 0, the conv
+        stem's map (B, Cs, keep_size, keep_size) (model.match_grid)."""
         if img.shape[-3:] != (3, self.image_size, self.image_size):
             raise ValueError(f"backbone expects (B, 3, {self.image_size}, {self.image_size}) images, "
                              f"got {tuple(img.shape)}")
-        x = self.patch_embed((img - self.mean) / self.std)  # (B, N, C)
+        img = (img - self.mean) / self.std
+        x, kept = self.patch_embed(img, keep_size)  # (B, N, C)
         rope = self.rope(self.pos)  # once per forward, shared by every block
         for blk in self.enc_blocks:
             x = blk(x, rope)
-        return self.enc_norm(x)  # (B, N, C)
+        return self.enc_norm(x), kept  # (B, N, C)
 
 
 def _read_state_dict(path: str) -> dict[str, torch.Tensor]:

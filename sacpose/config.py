@@ -79,6 +79,8 @@ class ModelConfig:
         "match", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
                     "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "
                     "match = x^R a soft match among the reference keypoints' own object-centred points")
+    match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
+                                  "0 = the token grid (sacpose/fine_grid.py)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
 
@@ -91,11 +93,22 @@ class ModelConfig:
         if self.backbone_weights and self.patch_embed != "linear":
             raise ValueError("model.patch_embed must be 'linear' with model.backbone_weights: "
                              "CroCo checkpoints hold a linear patch projection")
+        if self.match_grid:
+            stages = {self.image_size >> k for k in range(1, self.patch_size.bit_length() - 1)}
+            if self.patch_embed != "conv" or self.match_grid not in stages or self.points != "match":
+                raise ValueError(f"model.match_grid={self.match_grid} needs model.patch_embed=conv, model.points=match "
+                                 f"and a stem stage of that size: one of {sorted(stages)} at image_size "
+                                 f"{self.image_size}, patch_size {self.patch_size}")
         for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
             heads = getattr(self, key)
             if self.embed_dim % heads or (self.embed_dim // heads) % 4:
                 raise ValueError(f"model.embed_dim={self.embed_dim} / model.{key}={heads} must give a "
                                  f"head dim divisible by 4 (2D RoPE rotates pairs in a y half and an x half)")
+
+    @property
+    def points_grid(self) -> int:
+        """Cells per side of the grid the pose head's points live on (and L_geo's targets)."""
+        return self.match_grid or self.grid_size
 
     @property
     def grid_size(self) -> int:
@@ -112,7 +125,7 @@ class ModelConfig:
 class LossConfig:
     """L = rec_weight (L_rec(q) + L_rec(r)) + mask_weight L_mask + rot_weight L_rot + pts_weight L_pts."""
     pts_weight: float = _f(1.0, 0.0, 1e3, "weight of L_pts (3D keypoint loss)")
-    rec_weight: float = _f(1.0, 0.0, 1e3, "weight of L_rec (reconstruction, per image)")
+    rec_weight: float = _f(0.0, 0.0, 1e3, "weight of L_rec (reconstruction, per image); 0 = no decoder pass")
     rot_weight: float = _f(2.0, 0.0, 1e3, "weight of L_rot (L1 on 6D)")
     mask_weight: float = _f(10.0, 0.0, 1e3, "weight of L_mask (BCE); 0 = ablation without mask loss")
     alpha: float = _f(0.3, 0.0, 10.0, "confidence regulariser alpha in c e - alpha log c")
@@ -122,7 +135,7 @@ class LossConfig:
         None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
     geometry_weight: float = _f(
         10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
-    match_weight: float = _f(5.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
+    match_weight: float = _f(10.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
     match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
 
 
@@ -134,7 +147,7 @@ PRESETS: dict[str, dict[str, object]] = {
     # without the keypoint encoder and with the plain SVD gradient: tests/test_params.py)
     "croco_vitb": dict(image_size=224, patch_embed="linear", canonical_inplane=False, embed_dim=768, depth=12,
                        num_heads=12, interaction_depth=3, interaction_heads=8, keypoints="learned",
-                       correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray"),
+                       correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray", match_grid=0),
 }
 
 
@@ -150,7 +163,7 @@ class TrainConfig:
     """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
 
     seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=10, metadata={"min": 1, "max": 100_000})
+    epochs: int = field(default=14, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})

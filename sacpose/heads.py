@@ -13,7 +13,10 @@ correspondence (paper, ``model.points=ray``):
   model of two cameras turning about the object.
 dense (ablation 'Dense Reg.'): every keypoint regresses a 6D rotation; dR = GS(mean of the 6D).
 global (ablation 'Global Reg.'): one 6D rotation from the mean-pooled keypoint features.
-Every head maps (features (B, K, C), uv (B, K, 2)) to a dict with at least "dR" (B, 3, 3).
+Every head maps (refined query features (D, K, C), their uv (D, K, 2), and each image's own
+keypoint features (2B, K, C) and uv (2B, K, 2), stacked [query; reference]) to a dict with at least
+"dR" (D, 3, 3); D = B at inference, 2B in symmetric training (direction d's query is image d, its
+reference image d's partner).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import torch.nn.functional as F
 from .attention import Mlp
 from .config import ModelConfig
 from .correspondence import positional_encoding
+from .interaction import swap_pair
 from .geometry import rotation_6d_to_matrix, weighted_svd_rotation
 
 DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
@@ -117,10 +121,12 @@ class MatchingHead(nn.Module):
         """(B, K, C), (B, K, 2) -> (B, K, 3) each keypoint's surface point about the object's centre."""
         return self.mono(torch.cat([feats, positional_encoding(2.0 * uv - 1.0, self.pe_freqs)], dim=-1))
 
-    def forward(self, feats: torch.Tensor, uv: torch.Tensor, f_query: torch.Tensor, f_ref: torch.Tensor,
-                uv_ref: torch.Tensor) -> dict[str, torch.Tensor]:
-        x_q = self.monocular_points(f_query, uv)  # (B, K, 3)
-        x_ref = self.monocular_points(f_ref, uv_ref)  # (B, K', 3)
+    def forward(self, feats: torch.Tensor, uv: torch.Tensor, image_feats: torch.Tensor,
+                image_uv: torch.Tensor) -> dict[str, torch.Tensor]:
+        D = feats.shape[0]
+        x_own = self.monocular_points(image_feats, image_uv)  # (2B, K, 3) once per image
+        x_q, x_ref = x_own[:D], swap_pair(x_own)[:D]  # (D, K, 3), (D, K', 3)
+        f_ref = swap_pair(image_feats)[:D]  # (D, K', C)
         q = F.normalize(self.to_query(feats), dim=-1)  # (B, K, C)
         k = F.normalize(self.to_key(f_ref), dim=-1)  # (B, K', C)
         logits = (q @ k.mT) / self.tau  # (B, K, K')

@@ -21,6 +21,7 @@ from .backbone import ViTBackbone, load_croco_weights
 from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
 from .decoder import ReconstructionDecoder
+from .fine_grid import FineGrid, cell_mask
 from .heads import build_pose_head
 from .interaction import FeatureInteraction, swap_pair
 from .keypoints import build_keypoint_extractor
@@ -46,8 +47,10 @@ class SACPose(nn.Module):
         self.interaction = FeatureInteraction(cfg)
         self.mask_head = MaskHead(cfg)
         self.keypoints = build_keypoint_extractor(cfg)
-        self.decoder = ReconstructionDecoder(cfg)
+        # no decoder when L_rec is off: no parameters without gradients (DDP refuses them)
+        self.decoder = ReconstructionDecoder(cfg) if loss.rec_weight > 0 else None
         self.correspondence = CorrespondenceEstimator(cfg)
+        self.fine = FineGrid(cfg, self.backbone.stem_width(cfg.match_grid)) if cfg.match_grid else None
         self.pose_head = build_pose_head(cfg)
         self.perceptual = build_perceptual(loss)  # None unless loss.vgg_weights is set
         grid_uv = positions_to_uv(self.backbone.pos, cfg.grid_size, cfg.grid_size)
@@ -62,14 +65,14 @@ class SACPose(nn.Module):
         """query_img, ref_img (B, 3, S, S) RGB in [0, 1] (or uint8 0..255) -> dict of outputs (layout: module doc).
 
         mask_logits (2B, 1, S, S); keypoints (2B, K, 2) as (u, v) in [0, 1]; heatmap (2B, K, N)
-        (learned keypoints); recon (2B, 3, S, S) if reconstruct; dR (D, 3, 3); for
+        (learned keypoints); recon (2B, 3, S, S) if reconstruct and loss.rec_weight > 0; dR (D, 3, 3); for
         regression=correspondence also points_query, points_ref (D, K, 3), confidence (D, K),
         depth (D, K); D = 2B if symmetric else B.
         """
         B = query_img.shape[0]
         query_img, ref_img = image_to_float(query_img), image_to_float(ref_img)
         pos = self.backbone.pos
-        x = self.backbone(torch.cat([query_img, ref_img], dim=0))  # (2B, N, C)
+        x, stem_map = self.backbone(torch.cat([query_img, ref_img], dim=0), self.cfg.match_grid)  # (2B, N, C)
         x = self.interaction(x, pos)  # (2B, N, C)
         mask_logits, patch_mask = self.mask_head(x, pos)  # (2B, 1, S, S), (2B, N, 1)
         x = x * patch_mask  # F' = F^(L) (.) M, each image with its own mask
@@ -77,13 +80,20 @@ class SACPose(nn.Module):
         out = {"mask_logits": mask_logits, "keypoints": kp.uv}
         if kp.heatmap is not None:
             out["heatmap"] = kp.heatmap
-        if reconstruct:
+        if reconstruct and self.decoder is not None:
             out["recon"] = self.decoder(kp.uv, kp.features, self.grid_uv)  # (2B, 3, S, S)
         f_q, uv_q, f_r, uv_r = kp.features, kp.uv, swap_pair(kp.features), swap_pair(kp.uv)
         if not symmetric:  # inference: only the query image acts as query
             f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]
         f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (D, K, C)
-        out.update(self.pose_head(f_hat, uv_q, f_q, f_r, uv_r))  # dR (D, 3, 3), points, confidence
+        image_feats, image_uv = kp.features, kp.uv  # (2B, K, C), (2B, K, 2) per image
+        if self.fine is not None:  # match, lift and solve on the finer cells (model.match_grid)
+            stem_map = stem_map * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
+            image_feats = self.fine(stem_map, kp.features)  # (2B, M, C)
+            image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
+            D = f_hat.shape[0]
+            f_hat, uv_q = self.fine(stem_map[:D], f_hat), image_uv[:D]  # (D, M, C): cells with what the query found
+        out.update(self.pose_head(f_hat, uv_q, image_feats, image_uv))  # dR (D, 3, 3), points, confidence
         return out
 
     @torch.no_grad()

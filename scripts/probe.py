@@ -65,7 +65,7 @@ def main() -> int:
     params = load_params(tmp)
     cfg, mcfg = params.train, params.model
     seed_everything(cfg.seed, cfg.deterministic)
-    points_grid = mcfg.grid_size if params.loss.geometry_weight > 0 else 0
+    points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0
     train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed,
                                inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
                                canonical=mcfg.canonical_inplane, points_grid=points_grid)

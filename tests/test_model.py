@@ -61,15 +61,19 @@ def test_config_invariants_name_the_key(kwargs, key):
 
 # ----------------------------------------------------------------------------- shapes
 
-def check_shapes(out, B, K, S, N, D):
+def check_shapes(out, B, K, S, N, D, P=None, recon=True):
+    """K keypoints on N patches; P correspondence points (K, or match_grid^2 cells); recon: L_rec is on."""
+    P = P or K
     assert out["mask_logits"].shape == (2 * B, 1, S, S)
     assert out["keypoints"].shape == (2 * B, K, 2)
-    assert out["recon"].shape == (2 * B, 3, S, S)
     assert out["dR"].shape == (D, 3, 3) and is_rotation(out["dR"].detach())
-    assert out["points_query"].shape == out["points_ref"].shape == (D, K, 3)
-    assert out["confidence"].shape == (D, K)
+    assert out["points_query"].shape == out["points_ref"].shape == (D, P, 3)
+    assert out["confidence"].shape == (D, P)
     assert ((out["keypoints"] >= 0) & (out["keypoints"] <= 1)).all()
-    assert ((out["recon"] >= 0) & (out["recon"] <= 1)).all()
+    assert ("recon" in out) == recon
+    if recon:
+        assert out["recon"].shape == (2 * B, 3, S, S)
+        assert ((out["recon"] >= 0) & (out["recon"] <= 1)).all()
     if "heatmap" in out:
         assert out["heatmap"].shape == (2 * B, K, N)
 
@@ -79,8 +83,10 @@ def test_forward_shapes_default():
     model = SACPose(cfg)
     b = make_batch(2, cfg.image_size)
     K = cfg.num_keypoints
-    check_shapes(model(b["query"], b["ref"]), 2, K, cfg.image_size, cfg.grid_size ** 2, D=2)
-    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, K, cfg.image_size, cfg.grid_size ** 2, D=4)
+    P = cfg.points_grid ** 2  # the default matches on the stem's finer cells
+    check_shapes(model(b["query"], b["ref"]), 2, K, cfg.image_size, cfg.grid_size ** 2, D=2, P=P, recon=False)
+    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, K, cfg.image_size, cfg.grid_size ** 2, D=4, P=P,
+                 recon=False)
     model.eval()
     R = model.predict_rotation(b["query"], b["ref"])
     assert R.shape == (2, 3, 3) and not R.requires_grad and is_rotation(R)
@@ -287,6 +293,29 @@ def test_object_points_with_geometry_loss_train_every_parameter(keypoints, point
     model.eval()
     b = make_batch(2, cfg.image_size)
     assert is_rotation(model.predict_rotation(b["query"], b["ref"]))
+
+
+def test_match_grid_solves_on_the_stem_cells_and_trains_every_parameter():
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8)  # 4x4 tokens, 8x8 cells
+    assert cfg.grid_size == 4 and cfg.points_grid == 8
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert losses["geo"] > 0 and losses["match"] > 0 and torch.isfinite(losses["loss"])
+    assert params_without_grad(model) == []
+    model.eval()
+    b = make_batch(2, cfg.image_size)
+    out = model(b["query"], b["ref"], reconstruct=False)
+    assert out["points_query"].shape == out["points_ref_own"].shape == (2, 64, 3)
+    assert out["match_logits"].shape == (2, 64, 64) and is_rotation(out["dR"])
+
+
+@pytest.mark.parametrize("kwargs, message", [(dict(match_grid=6), "stem stage"), (dict(match_grid=8, points="object"), "points=match"),
+                                             (dict(match_grid=8, patch_embed="linear"), "patch_embed=conv")])
+def test_match_grid_must_be_a_stem_stage_of_the_matching_head(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ModelConfig(**kwargs)
 
 
 def test_geometry_loss_is_zero_at_the_rendered_points_and_ignores_the_background():

@@ -147,13 +147,14 @@ def one_thread():
 
 # params.yaml as it is (dense keypoints, matched object points, L_geo and L_match), and the same
 # with the paper's learned keypoints (mask-steered heatmaps, points sampled through the heatmaps).
-LEARNED = {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2}
+LEARNED = {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2, "match_grid": 0}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("overrides", [{}, LEARNED], ids=["params", "learned-keypoints"])
 def test_overfit_eight_pairs(one_thread, overrides):
-    batch = fixed_pairs()
+    model_cfg = dataclasses.replace(load_params(Path(__file__).resolve().parents[1] / "params.yaml").model, **overrides)
+    batch = fixed_pairs(grid=model_cfg.points_grid)  # surface points on the grid the pose head solves on
     assert batch["query_mask"].mean(dim=(1, 2, 3)).min() > 0.1, "object not in view"
     model, curve = overfit(batch, **overrides)
     assert curve[-1][1] < TARGET_DEG, f"mean rotation error {curve[-1][1]:.1f} deg after {curve[-1][0]} steps"

@@ -102,7 +102,7 @@ def test_paper_profile_is_valid_and_has_the_papers_settings(repo_root):
     assert (m.keypoints, m.n_kpt, m.patch_embed, m.canonical_inplane, m.keypoint_encoder, m.points) == \
         ("learned", 48, "linear", False, False, "ray")
     assert (m.interaction_depth, m.keypoint_depth, m.correspondence_depth) == (3, 4, 4)
-    assert m.svd_gradient_floor <= 1e-6 and loss.geometry_weight == 0 and loss.match_weight == 0
+    assert m.svd_gradient_floor <= 1e-6 and loss.geometry_weight == 0 and loss.match_weight == 0 and loss.rec_weight == 1
     assert (loss.rec_weight, loss.mask_weight, loss.rot_weight, loss.pts_weight, loss.alpha) == (1, 10, 2, 1, 0.3)
 
 

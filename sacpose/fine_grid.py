@@ -1,0 +1,52 @@
+"""Correspondence cells finer than the token grid (``model.match_grid``).
+
+At 64 px a 4x4 token grid leaves about ten patches on the object, of which a query image shares
+four or five with its reference: too few correspondences for a stable wSVD, and each a quarter
+of the object wide. Running the transformer at 8x8 tokens costs 4x per step (docs/probes.md).
+Instead the correspondences live on the conv stem's finer map (stride 8 at match_grid 8): each
+cell's feature is an MLP of [its stem feature (local appearance), the bilinearly upsampled token
+feature (context, and for the query side what the correspondence module found in the
+reference), a sinusoidal code of its (u, v)]. The pose head then matches, lifts and solves over
+match_grid^2 cells instead of grid^2 tokens, as LoFTR refines coarse matches on a finer map.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .attention import Mlp, layer_norm
+from .config import ModelConfig
+from .correspondence import positional_encoding
+
+
+def cell_centres(cells: int) -> torch.Tensor:
+    """(cells^2, 2) (u, v) centres of a cells x cells grid in [0, 1], row-major."""
+    centres = (torch.arange(cells, dtype=torch.float32) + 0.5) / cells
+    v, u = torch.meshgrid(centres, centres, indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
+
+
+class FineGrid(nn.Module):
+    def __init__(self, cfg: ModelConfig, stem_width: int):
+        super().__init__()
+        self.grid, self.cells, self.pe_freqs = cfg.grid_size, cfg.match_grid, cfg.pe_freqs
+        C = cfg.embed_dim
+        self.mlp = Mlp(stem_width + C + 2 + 4 * cfg.pe_freqs, C, C)
+        self.norm = layer_norm(C)
+        self.register_buffer("uv", cell_centres(cfg.match_grid), persistent=False)  # (M, 2)
+
+    def forward(self, stem_map: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """stem_map (B, Cs, g, g), tokens (B, N, C) on the token grid -> cell features (B, g^2, C)."""
+        B, N, C = tokens.shape
+        coarse = tokens.transpose(1, 2).reshape(B, C, self.grid, self.grid)
+        up = F.interpolate(coarse, size=self.cells, mode="bilinear", align_corners=False)  # (B, C, g, g)
+        code = positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs).expand(B, -1, -1)  # (B, M, 2 + 4 F)
+        x = torch.cat([stem_map.flatten(2).transpose(1, 2), up.flatten(2).transpose(1, 2), code], dim=-1)
+        return self.norm(self.mlp(x))  # (B, M, C)
+
+
+def cell_mask(mask_logits: torch.Tensor, cells: int) -> torch.Tensor:
+    """(B, 1, S, S) mask logits -> (B, 1, cells, cells) predicted object fraction per cell."""
+    return F.adaptive_avg_pool2d(torch.sigmoid(mask_logits), cells)
