@@ -67,7 +67,7 @@ class Subject:
         self.infer_calls, self.train_calls = infer_calls, train_calls
         self.model = model if model is not None else SACPose(model_preset(preset, **overrides))
         S = self.model.cfg.image_size
-        grid = self.model.cfg.grid_size if self.model.needs_surface_points else 0
+        grid = self.model.cfg.points_grid if self.model.needs_surface_points else 0
         self.one, self.batch = make_batch(1, S), make_batch(train_batch, S, grid)
         self.latency_s: list[float] = []
         self.step_s: list[float] = []
@@ -130,13 +130,17 @@ def main() -> None:
     plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
     subjects = {preset + suffix: Subject(preset, kw, *plan)
                 for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
-    # What `make repro` trains (params.yaml), and the same model with the paper's ray points and
-    # without the depth-supervised losses (the previous CPU default).
+    # What `make repro` trains (params.yaml); the previous CPU default (matches between the 4x4
+    # tokens, L_rec and its decoder on); and that one with the paper's ray points, without the
+    # depth-supervised losses (the default before it).
     params = load_params(PARAMS)
+    previous_model, previous_loss = replace(params.model, match_grid=0), replace(params.loss, rec_weight=1.0, match_weight=5.0)
     subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
+    subjects["previous default"] = Subject(
+        "params.yaml", {"match_grid": 0}, *plans["default"], model=SACPose(previous_model, previous_loss))
     subjects["params.yaml+points=ray"] = Subject(
-        "params.yaml", {"points": "ray"}, *plans["default"],
-        model=SACPose(replace(params.model, points="ray"), replace(params.loss, geometry_weight=0.0, match_weight=0.0)))
+        "params.yaml", {"points": "ray", "match_grid": 0}, *plans["default"],
+        model=SACPose(replace(previous_model, points="ray"), replace(previous_loss, geometry_weight=0.0, match_weight=0.0)))
     for r in range(args.rounds):  # interleaved, so load from other processes hits every variant alike
         for name, subject in subjects.items():
             subject.time_round()
