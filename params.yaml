@@ -107,7 +107,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 14  # 7938 steps of 16 pairs: about 20 min on 2 cores (a step costs 0.95x the previous default's 5670)
+  epochs: 14  # 7938 steps of 16 pairs: 22 min on 2 cores (a step costs 0.95x the previous default's)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.0003

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dataclasses import replace  # noqa: E402
 
 from pipeline.params import load_params  # noqa: E402
-from sacpose import SACPose, model_preset, random_rotations  # noqa: E402
+from sacpose import LossConfig, SACPose, model_preset, random_rotations  # noqa: E402
 
 ABLATIONS = {"": {}, "+keypoints=dense": dict(keypoints="dense"),
              "+regression=dense": dict(regression="dense"), "+regression=global": dict(regression="global")}
@@ -65,7 +65,11 @@ class Subject:
                  model: SACPose | None = None):
         self.preset, self.overrides, self.train_batch = preset, overrides, train_batch
         self.infer_calls, self.train_calls = infer_calls, train_calls
-        self.model = model if model is not None else SACPose(model_preset(preset, **overrides))
+        if model is None:  # a regression ablation has no points for the depth-supervised losses
+            cfg = model_preset(preset, **overrides)
+            supervised = cfg.regression == "correspondence" and cfg.points != "ray"
+            model = SACPose(cfg, LossConfig() if supervised else LossConfig(geometry_weight=0.0, match_weight=0.0))
+        self.model = model
         S = self.model.cfg.image_size
         grid = self.model.cfg.points_grid if self.model.needs_surface_points else 0
         self.one, self.batch = make_batch(1, S), make_batch(train_batch, S, grid)

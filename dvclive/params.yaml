@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 10
+  epochs: 14
   batch_size: 16
   optimizer: adamw
   lr: 0.0003
@@ -47,5 +47,6 @@ model:
   confidence: true
   svd_gradient_floor: 0.05
   points: match
+  match_grid: 8
   match_tau: 0.05
   pe_freqs: 6
