@@ -157,7 +157,7 @@ def main() -> None:
                                  ("params_M", "gmacs_inference_per_pair", "cpu_latency_ms_per_pair", "train_step_s")}
     by_kpt = {}
     for n in PAPER_GMACS:
-        model = SACPose(model_preset("croco_vitb", n_kpt=n)).eval()
+        model = SACPose(model_preset("croco_vitb", n_kpt=n), LossConfig(geometry_weight=0.0, match_weight=0.0)).eval()
         one = make_batch(1, 224)
         by_kpt[n] = count_macs(lambda: model.predict_rotation(one["query"], one["ref"])) / 1e9
     result = {
