@@ -19,6 +19,9 @@ from .config import LossConfig, ModelConfig
 from .model import SACPose
 
 FORMAT_VERSION = 1
+# Fields added after files of this version were written, with the value that builds those files'
+# models (a field's default may since have changed: model.match_grid defaults to 8 now).
+FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0}}
 
 
 class CheckpointError(ValueError):
@@ -32,6 +35,7 @@ def _config(cls, section: dict | None, path: Path):
     if unknown:
         raise CheckpointError(f"{path}: {cls.__name__} fields {', '.join(unknown)} are unknown to this code "
                               f"(written by a newer version?)")
+    section = {**FIELDS_ADDED_LATER.get(cls, {}), **section}
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in section.items()})
 
 

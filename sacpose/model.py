@@ -3,6 +3,7 @@
     images -> ViT backbone -> feature interaction -> mask head (F' = F (.) M)
            -> keypoint extraction -> [reconstruction decoder]
            -> correspondence estimation (query keypoints attend to reference keypoints)
+           -> [cells of the conv stem's finer map carry the keypoint features: model.match_grid]
            -> heads (x^Q, x^R, c) -> wSVD -> dR (maps query-camera to reference-camera coordinates)
 
 Batch layout: both images of a pair go through the shared network stacked on the batch axis,

@@ -133,3 +133,19 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
     # what is left is resampling the 32 px input twice instead of once (a model without the
     # canonical turn has no such guarantee, but no property says how far off it must be)
     assert max(errors) < 5.0, errors
+
+
+def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_path):
+    """Files written before `model.match_grid` existed matched between the tokens: they must load
+    as that model although the field's default is now the stem's finer cells."""
+    from dataclasses import replace
+
+    from pipeline.config import to_mapping
+    cfg = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=0)
+    model = SACPose(cfg, TINY_LOSS)
+    sections = {"model": to_mapping(cfg), "loss": to_mapping(TINY_LOSS)}
+    del sections["model"]["match_grid"]  # as an older file stores it
+    save_model(tmp_path / "old.pt", model, sections)
+    loaded, _ = load_model(tmp_path / "old.pt")
+    assert loaded.cfg.match_grid == 0 and loaded.fine is None
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
