@@ -86,9 +86,13 @@ model:
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
   svd_gradient_floor: 0.05  # floor of the singular-value sums in the wSVD gradient (1e-6: none to speak of)
+  svd_centre: false  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   match_tau: 0.05  # temperature of the cosine match logits (points=match)
+  matcher: softmax  # points=match: softmax (row softmax, confidence MLP) | sinkhorn (dustbin optimal transport, confidence = mass off the dustbin)
+  sinkhorn_iters: 10  # Sinkhorn iterations (matcher=sinkhorn)
+  match_context: false  # points=match: match against the reference cells refined with the query as their reference (both sides see the other)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
 
@@ -104,6 +108,7 @@ loss:
   geometry_weight: 10.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
   match_weight: 10.0  # L_match (x2 the previous 5: matching is what limits the model, docs/probes.md): cross-entropy of the match logits against the rendered correspondences (points=match)
   match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
+  matchability_weight: 0.0  # points=match: > 0 trains the confidence by BCE towards the probability of the true match (0 where none is) instead of alpha log c
 
 train:
   seed: 0

@@ -75,6 +75,8 @@ class ModelConfig:
     # 1/(s2 + s3) explodes: at 1e-6, L_rot's gradient norm at initialisation was 70.9 against the
     # mask loss's 8.8; at 0.05 it is 12.6 (docs/probes.md).
     svd_gradient_floor: float = _f(0.05, 1e-12, 1.0, "floor of the singular-value sums in the wSVD gradient")
+    svd_centre: bool = _f(False, help="wSVD about the weighted centroids of the two point sets (Kabsch with a "
+                                      "translation), not about the origin (model.points=object|match)")
     points: Literal["ray", "object", "match"] = _f(
         "match", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
                     "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "
@@ -82,6 +84,14 @@ class ModelConfig:
     match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
                                   "0 = the token grid (sacpose/fine_grid.py)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
+    matcher: Literal["softmax", "sinkhorn"] = _f(
+        "softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
+                        "Sinkhorn with a dustbin (SuperGlue), confidence = the mass off the dustbin")
+    sinkhorn_iters: int = _f(10, 1, 100, "Sinkhorn iterations (model.matcher=sinkhorn)")
+    match_context: bool = _f(
+        False, help="model.points=match: match against the reference cells as refined by the correspondence module "
+                    "with the query as their reference (LoFTR: both sides see the other), not their own features; "
+                    "inference then runs the correspondence module in both directions")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
 
     def __post_init__(self):
@@ -99,6 +109,8 @@ class ModelConfig:
                 raise ValueError(f"model.match_grid={self.match_grid} needs model.patch_embed=conv, model.points=match "
                                  f"and a stem stage of that size: one of {sorted(stages)} at image_size "
                                  f"{self.image_size}, patch_size {self.patch_size}")
+        if self.match_context and self.points != "match":
+            raise ValueError("model.match_context needs model.points=match")
         for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
             heads = getattr(self, key)
             if self.embed_dim % heads or (self.embed_dim // heads) % 4:
@@ -137,6 +149,9 @@ class LossConfig:
         10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
     match_weight: float = _f(10.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
     match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
+    matchability_weight: float = _f(
+        0.0, 0.0, 1e3, "model.points=match: > 0 trains the confidence by BCE towards the probability its soft match "
+                       "gives the true reference cell (0 where none is true) instead of by alpha log c")
 
 
 # Named presets: the fields each one changes from ModelConfig's defaults. The defaults are

@@ -183,8 +183,11 @@ class _OrthogonalFactor(torch.autograd.Function):
 
 
 def weighted_svd_rotation(x_src: torch.Tensor, x_dst: torch.Tensor,
-                          weights: Optional[torch.Tensor] = None, eps: float = 1e-6) -> torch.Tensor:
-    """Rotation R minimising sum_i w_i ||x_dst_i - R x_src_i||^2 (rotation only, about the origin).
+                          weights: Optional[torch.Tensor] = None, eps: float = 1e-6,
+                          centre: bool = False) -> torch.Tensor:
+    """Rotation R minimising sum_i w_i ||x_dst_i - R x_src_i||^2 (rotation only, about the origin;
+    with ``centre`` sum_i w_i ||x_dst_i - R x_src_i - t||^2 over R and t: Kabsch about the weighted
+    centroids, so a shift common to one side's points does not bias R).
 
     x_src, x_dst: (..., N, 3); weights: (..., N) non-negative or None (uniform) -> R: (..., 3, 3).
     H = sum_i w_i x_src_i x_dst_i^T = U S V^T, R = V diag(1, 1, det(V U^T)) U^T (reflection fixed).
@@ -203,6 +206,10 @@ def weighted_svd_rotation(x_src: torch.Tensor, x_dst: torch.Tensor,
                          f"got {tuple(weights.shape)}")
     with torch.autocast(x_src.device.type, enabled=False):  # float64 even inside a bf16 autocast region
         src, dst, w = x_src.double(), x_dst.double(), weights.double()
+        if centre:
+            share = (w / w.sum(dim=-1, keepdim=True).clamp_min(1e-12))[..., None]  # (..., N, 1)
+            src = src - (share * src).sum(dim=-2, keepdim=True)
+            dst = dst - (share * dst).sum(dim=-2, keepdim=True)
         H = torch.einsum("...n,...ni,...nj->...ij", w, src, dst)  # (..., 3, 3)
         H = H / (H.square().sum(dim=(-2, -1), keepdim=True) + eps * eps).sqrt()
         return _OrthogonalFactor.apply(H, eps).to(x_src.dtype)

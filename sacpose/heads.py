@@ -31,6 +31,7 @@ from .config import ModelConfig
 from .correspondence import positional_encoding
 from .interaction import swap_pair
 from .geometry import rotation_6d_to_matrix, weighted_svd_rotation
+from .matching import log_optimal_transport
 
 DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
@@ -55,7 +56,7 @@ class CorrespondenceHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence = cfg.pe_freqs, cfg.confidence
-        self.svd_floor = cfg.svd_gradient_floor
+        self.svd_floor, self.svd_centre = cfg.svd_gradient_floor, cfg.svd_centre and cfg.points == "object"
         self.object_points = cfg.points == "object"
         if self.object_points:
             self.query_point = Mlp(C, C, 3)  # x^Q regressed: object-centred, query-camera axes
@@ -73,7 +74,7 @@ class CorrespondenceHead(nn.Module):
         out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
         x_r = out[..., :3]  # (B, K, 3) reference frame
         conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor)  # (B, 3, 3): x_r ~ dR @ x_q
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (B, 3, 3): x_r ~ dR @ x_q
         return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": depth}
 
 
@@ -112,32 +113,49 @@ class MatchingHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence, self.tau = cfg.pe_freqs, cfg.confidence, cfg.match_tau
-        self.svd_floor = cfg.svd_gradient_floor
+        self.svd_floor, self.svd_centre = cfg.svd_gradient_floor, cfg.svd_centre
         self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
         self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
-        self.conf = Mlp(C + 1, C, 1)
+        self.sinkhorn_iters = cfg.sinkhorn_iters if cfg.matcher == "sinkhorn" else 0
+        if self.sinkhorn_iters:  # confidence = the assignment's mass off the dustbin
+            self.dustbin = nn.Parameter(torch.tensor(1.0))
+        else:
+            self.conf = Mlp(C + 1, C, 1)
 
     def monocular_points(self, feats: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         """(B, K, C), (B, K, 2) -> (B, K, 3) each keypoint's surface point about the object's centre."""
         return self.mono(torch.cat([feats, positional_encoding(2.0 * uv - 1.0, self.pe_freqs)], dim=-1))
 
     def forward(self, feats: torch.Tensor, uv: torch.Tensor, image_feats: torch.Tensor,
-                image_uv: torch.Tensor) -> dict[str, torch.Tensor]:
+                image_uv: torch.Tensor, ref_feats: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """ref_feats (D, K', C): the reference keypoints' features to match (default: their own)."""
         D = feats.shape[0]
         x_own = self.monocular_points(image_feats, image_uv)  # (2B, K, 3) once per image
         x_q, x_ref = x_own[:D], swap_pair(x_own)[:D]  # (D, K, 3), (D, K', 3)
-        f_ref = swap_pair(image_feats)[:D]  # (D, K', C)
+        f_ref = swap_pair(image_feats)[:D] if ref_feats is None else ref_feats  # (D, K', C)
         q = F.normalize(self.to_query(feats), dim=-1)  # (B, K, C)
         k = F.normalize(self.to_key(f_ref), dim=-1)  # (B, K', C)
         logits = (q @ k.mT) / self.tau  # (B, K, K')
-        match = torch.softmax(logits, dim=-1)
-        x_r = match @ x_ref  # (B, K, 3)
-        peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
-        conf = torch.sigmoid(self.conf(torch.cat([feats, peak], dim=-1))[..., 0]) if self.confidence \
-            else torch.ones_like(x_q[..., 0])
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor)  # (B, 3, 3)
-        return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": x_q[..., 2],
-                "match_logits": logits, "points_ref_own": x_ref}
+        out = {"match_logits": logits}
+        if self.sinkhorn_iters:
+            log_assign = log_optimal_transport(logits, self.dustbin, self.sinkhorn_iters)  # (B, K+1, K'+1)
+            assign = log_assign[:, :-1, :-1].exp()  # (B, K, K') real-to-real mass, rows sum <= 1
+            matchable = assign.sum(dim=-1)  # (B, K)
+            x_r = (assign @ x_ref) / matchable[..., None].clamp_min(1e-6)  # (B, K, 3)
+            conf = matchable if self.confidence else torch.ones_like(matchable)
+            out["match_log_assign"] = log_assign
+        else:
+            match = torch.softmax(logits, dim=-1)
+            x_r = match @ x_ref  # (B, K, 3)
+            peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
+            conf = torch.ones_like(x_q[..., 0])
+            if self.confidence:
+                out["confidence_logits"] = self.conf(torch.cat([feats, peak], dim=-1))[..., 0]  # (B, K)
+                conf = torch.sigmoid(out["confidence_logits"])
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (B, 3, 3)
+        out.update({"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": x_q[..., 2],
+                    "points_ref_own": x_ref})
+        return out
 
 
 def build_pose_head(cfg: ModelConfig) -> nn.Module:

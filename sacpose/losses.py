@@ -69,6 +69,24 @@ def match_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-1)
 
 
+def assignment_loss(log_assign: torch.Tensor, row_targets: torch.Tensor, col_targets: torch.Tensor) -> torch.Tensor:
+    """NLL of a dustbin assignment (D, K+1, K'+1) (SuperGlue): each query cell's true reference cell
+    (row_targets (D, K), -1 = the dustbin) and each unmatched reference cell's dustbin (col_targets (D, K'))."""
+    K, K2 = row_targets.shape[1], col_targets.shape[1]
+    rows = torch.where(row_targets >= 0, row_targets, torch.full_like(row_targets, K2))  # (D, K)
+    row_nll = -log_assign[:, :K, :].gather(2, rows[..., None])[..., 0]  # (D, K)
+    col_nll = -log_assign[:, K, :K2]  # (D, K') unmatched reference cells into the bottom dustbin
+    col_unmatched = (col_targets < 0).to(log_assign)
+    return (row_nll.sum() + (col_nll * col_unmatched).sum()) / (row_nll.numel() + col_unmatched.sum())
+
+
+def matchability_loss(confidence_logits: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """BCE of confidence logits (D, K) towards the soft match's probability of the true reference
+    cell (no gradient into the match; 0 where the cell has no true match: targets (D, K) = -1)."""
+    prob = torch.softmax(logits.detach(), dim=-1).gather(-1, targets.clamp_min(0)[..., None])[..., 0]  # (D, K)
+    return F.binary_cross_entropy_with_logits(confidence_logits, torch.where(targets >= 0, prob, torch.zeros_like(prob)))
+
+
 def rotation_loss(dR: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
     """(B, 3, 3), (B, 3, 3) -> scalar L1 distance of the 6D representations."""
     return (matrix_to_rotation_6d(dR) - matrix_to_rotation_6d(dR_gt)).abs().sum(-1).mean()
@@ -123,8 +141,12 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     rot = rotation_loss(out["dR"], dR_gt)
     pts = zero
     if "points_ref" in out:
-        pts = points_loss(out["points_ref"], out["points_query"], dR_gt, out["confidence"], cfg.alpha)
-    geo = match = zero
+        # a Sinkhorn confidence is trained by the assignment's dustbin, not pushed to 1 by alpha log c
+        conf = out["confidence"]
+        if "match_log_assign" in out or cfg.matchability_weight > 0:  # the confidence has its own target
+            conf = conf.detach()
+        pts = points_loss(out["points_ref"], out["points_query"], dR_gt, conf, cfg.alpha)
+    geo = match = matchability = zero
     if surface is not None and cfg.geometry_weight > 0:
         heatmap = out.get("heatmap")
         target = keypoint_targets(surface[0], heatmap)  # (2B, K, 3)
@@ -133,11 +155,17 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
         if "match_logits" in out and cfg.match_weight > 0:  # image side [q; r] -> the partner of each direction
             partner, partner_weight = target.roll(B, dims=0), weight.roll(B, dims=0)
             targets = match_targets(target, weight, partner, partner_weight, dR_gt, cfg.match_radius)
-            match = match_loss(out["match_logits"], targets)
+            if "match_log_assign" in out:  # the reference cells no query cell sees belong in the dustbin too
+                seen_by = match_targets(partner, partner_weight, target, weight, dR_gt.mT, cfg.match_radius)
+                match = assignment_loss(out["match_log_assign"], targets, seen_by)
+            else:
+                match = match_loss(out["match_logits"], targets)
+                if cfg.matchability_weight > 0 and "confidence_logits" in out:
+                    matchability = matchability_loss(out["confidence_logits"], out["match_logits"], targets)
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
-            + cfg.geometry_weight * geo + cfg.match_weight * match)
+            + cfg.geometry_weight * geo + cfg.match_weight * match + cfg.matchability_weight * matchability)
     with torch.no_grad():
         err = angular_error_deg(out["dR"][:B], dR_gt[:B]).mean()
     return {"loss": loss, "rec": rec.detach(), "mask": mask.detach(), "rot": rot.detach(),
-            "pts": pts.detach(), "geo": geo.detach(), "match": match.detach(),
+            "pts": pts.detach(), "geo": geo.detach(), "match": match.detach(), "matchability": matchability.detach(),
             "rot_error_deg": err}

@@ -83,18 +83,20 @@ class SACPose(nn.Module):
             out["heatmap"] = kp.heatmap
         if reconstruct and self.decoder is not None:
             out["recon"] = self.decoder(kp.uv, kp.features, self.grid_uv)  # (2B, 3, S, S)
+        D = 2 * B if symmetric else B  # directions solved; inference: only the query image acts as query
+        both = symmetric or self.cfg.match_context  # match_context needs the reference refined by the query too
         f_q, uv_q, f_r, uv_r = kp.features, kp.uv, swap_pair(kp.features), swap_pair(kp.uv)
-        if not symmetric:  # inference: only the query image acts as query
+        if not both:
             f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]
-        f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (D, K, C)
+        f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (2B or B, K, C)
         image_feats, image_uv = kp.features, kp.uv  # (2B, K, C), (2B, K, 2) per image
         if self.fine is not None:  # match, lift and solve on the finer cells (model.match_grid)
             stem_map = stem_map * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
             image_feats = self.fine(stem_map, kp.features)  # (2B, M, C)
             image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
-            D = f_hat.shape[0]
-            f_hat, uv_q = self.fine(stem_map[:D], f_hat), image_uv[:D]  # (D, M, C): cells with what the query found
-        out.update(self.pose_head(f_hat, uv_q, image_feats, image_uv))  # dR (D, 3, 3), points, confidence
+            f_hat, uv_q = self.fine(stem_map[:len(f_hat)], f_hat), image_uv  # (2B or B, M, C): cells with what they found
+        ref_feats = swap_pair(f_hat)[:D] if self.cfg.match_context else None  # (D, M, C)
+        out.update(self.pose_head(f_hat[:D], uv_q[:D], image_feats, image_uv, ref_feats))  # dR (D, 3, 3), points, conf
         return out
 
     @torch.no_grad()

@@ -203,3 +203,14 @@ def test_wsvd_degenerate_no_nan(case):
     assert torch.isfinite(R).all() and is_rotation(R.detach().double(), 1e-5)
     for t in (x, y, w):
         assert torch.isfinite(t.grad).all()
+
+
+def test_centred_wsvd_recovers_a_rotation_whatever_the_shift_between_the_two_point_sets():
+    g = torch.Generator().manual_seed(3)
+    R = G.random_rotations(4, g)  # (4, 3, 3)
+    x = torch.randn(4, 30, 3, generator=g, dtype=torch.float64)
+    y = x @ R.double().mT + torch.randn(4, 1, 3, generator=g, dtype=torch.float64)  # shifted per pair
+    w = torch.rand(4, 30, generator=g, dtype=torch.float64) + 0.1
+    centred = G.weighted_svd_rotation(x, y, w, centre=True)
+    assert torch.allclose(centred, R.double(), atol=1e-5)
+    assert G.angular_error_deg(G.weighted_svd_rotation(x, y, w), R.double()).min() > 1.0  # the shift biases the plain fit

@@ -105,7 +105,7 @@ def test_forward_shapes_croco_vitb():
 def test_batch_input_contract_and_symmetric_losses_are_finite():
     model = SACPose(TINY, TINY_LOSS)
     losses = model.compute_losses(make_batch(3, TINY.image_size))
-    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "rot_error_deg"}
+    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "matchability", "rot_error_deg"}
     assert all(torch.isfinite(v) for v in losses.values())
     assert losses["loss"].requires_grad and not losses["rot_error_deg"].requires_grad
 
@@ -309,6 +309,46 @@ def test_match_grid_solves_on_the_stem_cells_and_trains_every_parameter():
     out = model(b["query"], b["ref"], reconstruct=False)
     assert out["points_query"].shape == out["points_ref_own"].shape == (2, 64, 3)
     assert out["match_logits"].shape == (2, 64, 64) and is_rotation(out["dR"])
+
+
+def test_sinkhorn_matcher_trains_every_parameter_and_weights_cells_by_their_matchability():
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, matcher="sinkhorn")
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    assert not hasattr(model.pose_head, "conf")  # the dustbin, not an MLP, gives the confidence
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert losses["match"] > 0 and torch.isfinite(losses["loss"])
+    assert params_without_grad(model) == []
+    model.eval()
+    b = make_batch(2, cfg.image_size)
+    out = model(b["query"], b["ref"], reconstruct=False)
+    real_mass = out["match_log_assign"][:, :-1, :-1].exp().sum(-1)  # (B, M)
+    assert torch.allclose(out["confidence"], real_mass) and ((real_mass > 0) & (real_mass < 1)).all()
+    assert is_rotation(out["dR"])
+
+
+def test_match_context_matches_the_reference_cells_refined_by_the_query():
+    """With model.match_context the reference cells matched against carry what they found in the
+    query: the same reference image gives other match features beside another query image."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, match_context=True)
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert params_without_grad(model) == [] and torch.isfinite(losses["loss"])
+    model.eval()
+    seen = []
+    model.pose_head.register_forward_hook(lambda module, args, output: seen.append(args[4]))
+    b, other = make_batch(2, cfg.image_size), make_batch(2, cfg.image_size, seed=1)
+    with torch.no_grad():
+        out = model(b["query"], b["ref"], reconstruct=False)
+        model(other["query"], b["ref"], reconstruct=False)
+        sym = model(b["query"], b["ref"], symmetric=True, reconstruct=False)
+    assert seen[0].shape == (2, 64, cfg.embed_dim) and not torch.allclose(seen[0], seen[1], atol=1e-4)
+    assert torch.allclose(sym["dR"][:2], out["dR"], atol=1e-5) and is_rotation(out["dR"])  # inference = the first half
+    with pytest.raises(ValueError, match="match_context"):
+        ModelConfig(points="object", match_grid=0, match_context=True)
 
 
 @pytest.mark.parametrize("kwargs, message", [(dict(match_grid=6), "stem stage"), (dict(match_grid=8, points="object"), "points=match"),
