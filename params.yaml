@@ -89,6 +89,7 @@ model:
   svd_centre: false  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
+  fine_depth: 0  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0)
   match_tau: 0.05  # temperature of the cosine match logits (points=match)
   matcher: softmax  # points=match: softmax (row softmax, confidence MLP) | sinkhorn (dustbin optimal transport, confidence = mass off the dustbin)
   sinkhorn_iters: 10  # Sinkhorn iterations (matcher=sinkhorn)

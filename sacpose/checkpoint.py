@@ -21,7 +21,9 @@ from .model import SACPose
 FORMAT_VERSION = 1
 # Fields added after files of this version were written, with the value that builds those files'
 # models (a field's default may since have changed: model.match_grid defaults to 8 now).
-FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0}}
+FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0, "svd_centre": False, "fine_depth": 0, "matcher": "softmax",
+                                    "match_context": False},
+                      LossConfig: {"matchability_weight": 0.0}}
 
 
 class CheckpointError(ValueError):

@@ -83,6 +83,8 @@ class ModelConfig:
                     "match = x^R a soft match among the reference keypoints' own object-centred points")
     match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
                                   "0 = the token grid (sacpose/fine_grid.py)")
+    fine_depth: int = _f(0, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
+                                  "reference cells, before matching (model.match_grid; LoFTR's fine level)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
     matcher: Literal["softmax", "sinkhorn"] = _f(
         "softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "

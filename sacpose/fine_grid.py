@@ -16,9 +16,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .attention import Mlp, layer_norm
+from .attention import CrossBlock, Mlp, layer_norm
 from .config import ModelConfig
 from .correspondence import positional_encoding
+from .rope import RoPE2D, uv_to_positions
 
 
 def cell_centres(cells: int) -> torch.Tensor:
@@ -36,6 +37,10 @@ class FineGrid(nn.Module):
         self.mlp = Mlp(stem_width + C + 2 + 4 * cfg.pe_freqs, C, C)
         self.norm = layer_norm(C)
         self.register_buffer("uv", cell_centres(cfg.match_grid), persistent=False)  # (M, 2)
+        self.blocks = nn.ModuleList([CrossBlock(C, cfg.correspondence_heads, cfg.mlp_ratio)
+                                     for _ in range(cfg.fine_depth)])
+        if cfg.fine_depth:
+            self.rope, self.refine_norm = RoPE2D(C // cfg.correspondence_heads, cfg.rope_base), layer_norm(C)
 
     def forward(self, stem_map: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """stem_map (B, Cs, g, g), tokens (B, N, C) on the token grid -> cell features (B, g^2, C)."""
@@ -46,7 +51,18 @@ class FineGrid(nn.Module):
         x = torch.cat([stem_map.flatten(2).transpose(1, 2), up.flatten(2).transpose(1, 2), code], dim=-1)
         return self.norm(self.mlp(x))  # (B, M, C)
 
+    def refine(self, query_cells: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
+        """(D, M, C) query cells attend to themselves and to the reference cells (D, M, C) -> (D, M, C)."""
+        if not self.blocks:
+            return query_cells
+        rope = self.rope(uv_to_positions(self.uv, self.cells, self.cells))  # cells share one grid
+        for blk in self.blocks:
+            query_cells = blk(query_cells, ref_cells, rope, rope)
+        return self.refine_norm(query_cells)
+
 
 def cell_mask(mask_logits: torch.Tensor, cells: int) -> torch.Tensor:
     """(B, 1, S, S) mask logits -> (B, 1, cells, cells) predicted object fraction per cell."""
     return F.adaptive_avg_pool2d(torch.sigmoid(mask_logits), cells)
+
+

@@ -95,6 +95,7 @@ class SACPose(nn.Module):
             image_feats = self.fine(stem_map, kp.features)  # (2B, M, C)
             image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
             f_hat, uv_q = self.fine(stem_map[:len(f_hat)], f_hat), image_uv  # (2B or B, M, C): cells with what they found
+            f_hat = self.fine.refine(f_hat, swap_pair(image_feats)[:len(f_hat)])  # model.fine_depth
         ref_feats = swap_pair(f_hat)[:D] if self.cfg.match_context else None  # (D, M, C)
         out.update(self.pose_head(f_hat[:D], uv_q[:D], image_feats, image_uv, ref_feats))  # dR (D, 3, 3), points, conf
         return out

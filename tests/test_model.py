@@ -311,6 +311,23 @@ def test_match_grid_solves_on_the_stem_cells_and_trains_every_parameter():
     assert out["match_logits"].shape == (2, 64, 64) and is_rotation(out["dR"])
 
 
+def test_fine_blocks_let_a_query_cell_see_the_reference_cells_and_train_every_parameter():
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, fine_depth=1)
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert params_without_grad(model) == [] and torch.isfinite(losses["loss"])
+    with torch.no_grad():  # past the near-zero initial output projections, as after training
+        for p in model.fine.blocks.parameters():
+            p.normal_(0.0, 0.2)
+    query_cells, ref_cells = torch.randn(1, 64, cfg.embed_dim), torch.randn(1, 64, cfg.embed_dim)
+    moved = ref_cells.clone()
+    moved[0, 5] += torch.randn(cfg.embed_dim)  # one reference cell changes: every query cell's refined feature changes
+    before, after = model.fine.refine(query_cells, ref_cells), model.fine.refine(query_cells, moved)
+    assert before.shape == (1, 64, cfg.embed_dim) and ((before - after).abs().sum(-1) > 1e-6).all()
+
+
 def test_sinkhorn_matcher_trains_every_parameter_and_weights_cells_by_their_matchability():
     torch.manual_seed(0)
     cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, matcher="sinkhorn")

@@ -144,8 +144,9 @@ def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_pat
     cfg = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=0)
     model = SACPose(cfg, TINY_LOSS)
     sections = {"model": to_mapping(cfg), "loss": to_mapping(TINY_LOSS)}
-    del sections["model"]["match_grid"]  # as an older file stores it
+    for later in ("match_grid", "svd_centre", "fine_depth", "matcher", "match_context"):
+        del sections["model"][later]  # as an older file stores it
     save_model(tmp_path / "old.pt", model, sections)
     loaded, _ = load_model(tmp_path / "old.pt")
-    assert loaded.cfg.match_grid == 0 and loaded.fine is None
+    assert loaded.cfg.match_grid == 0 and loaded.fine is None and loaded.cfg.svd_centre is False
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
