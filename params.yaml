@@ -86,7 +86,7 @@ model:
   regression: correspondence  # 3D correspondences + wSVD (paper) | mean of per-keypoint 6D rotations | 6D from pooled feature
   confidence: true  # predict per-keypoint confidence c (False: c = 1, ablation)
   svd_gradient_floor: 0.05  # floor of the singular-value sums in the wSVD gradient (1e-6: none to speak of)
-  svd_centre: false  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin
+  svd_centre: true  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin: a centre misjudged by one image's monocular points does not bias dR (docs/probes.md)
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   fine_depth: 0  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0)
@@ -116,7 +116,7 @@ train:
   epochs: 14  # 7938 steps of 16 pairs: 22 min on 2 cores (a step costs 0.95x the previous default's)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
-  lr: 0.0003
+  lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
   weight_decay: 0.05
   schedule: cosine
   warmup_steps: 100

@@ -75,7 +75,7 @@ class ModelConfig:
     # 1/(s2 + s3) explodes: at 1e-6, L_rot's gradient norm at initialisation was 70.9 against the
     # mask loss's 8.8; at 0.05 it is 12.6 (docs/probes.md).
     svd_gradient_floor: float = _f(0.05, 1e-12, 1.0, "floor of the singular-value sums in the wSVD gradient")
-    svd_centre: bool = _f(False, help="wSVD about the weighted centroids of the two point sets (Kabsch with a "
+    svd_centre: bool = _f(True, help="wSVD about the weighted centroids of the two point sets (Kabsch with a "
                                       "translation), not about the origin (model.points=object|match)")
     points: Literal["ray", "object", "match"] = _f(
         "match", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
@@ -183,7 +183,7 @@ class TrainConfig:
     epochs: int = field(default=14, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
-    lr: float = field(default=3e-4, metadata={"min": 0.0, "max": 1.0})
+    lr: float = field(default=1e-3, metadata={"min": 0.0, "max": 1.0})
     weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
     # cosine: linear warm-up then cosine to 0; step: x step_gamma every step_epochs (the paper's schedule)
     schedule: Literal["cosine", "step", "constant"] = "cosine"

@@ -100,14 +100,18 @@ def eval_error(model: SACPose, batch) -> float:
     return float(err)
 
 
+OVERFIT_LR = 3e-4
+
+
 def overfit(batch, max_steps: int = MAX_STEPS, **model_overrides) -> tuple[SACPose, list[tuple[int, float]]]:
     """Train params.yaml's model (with overrides) on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
     torch.manual_seed(0)
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
     model = SACPose(dataclasses.replace(params.model, **model_overrides), params.loss)
-    # params.yaml's learning rate: 1e-3 fits the dense default faster but throws learned keypoints
-    # about (their soft-argmax positions move with every step) and they stop fitting
-    opt = torch.optim.AdamW(model.parameters(), lr=params.train.lr, weight_decay=0.0)
+    # 3e-4, not params.yaml's 1e-3 (which the 16-pair, augmented CPU run prefers: docs/probes.md):
+    # on 8 fixed pairs 1e-3 throws learned keypoints about (their soft-argmax positions move with
+    # every step) and they stop fitting (111 deg after 300 steps)
+    opt = torch.optim.AdamW(model.parameters(), lr=OVERFIT_LR, weight_decay=0.0)
     warmup = 20  # linear warm-up, then cosine decay over max_steps
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * s / max_steps)))
