@@ -3,7 +3,7 @@ train:
   epochs: 14
   batch_size: 16
   optimizer: adamw
-  lr: 0.0003
+  lr: 0.001
   weight_decay: 0.05
   schedule: cosine
   warmup_steps: 100
@@ -46,7 +46,12 @@ model:
   regression: correspondence
   confidence: true
   svd_gradient_floor: 0.05
+  svd_centre: true
   points: match
   match_grid: 8
+  fine_depth: 0
   match_tau: 0.05
+  matcher: softmax
+  sinkhorn_iters: 10
+  match_context: false
   pe_freqs: 6
