@@ -126,6 +126,10 @@ train:
   workers: 0  # DataLoader workers; on 2 CPU cores the model, not decoding, is the cost
   augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR (with model.canonical_inplane the canonical turn, measured on the turned image, undoes it up to resampling)
   augment_background_p: 0.5  # per image: random background behind the mask
+  augment_residual_turn_p: 0.0  # per pair: the query turned again after its canonical turn, U[-deg, deg], so the in-plane residuals the shading leaves are learned
+  augment_residual_turn_deg: 180.0
+  augment_colour_p: 0.0  # per image: the object's RGB times brightness x per-channel gains U[1 - s, 1 + s], before the canonical turn is measured
+  augment_colour_strength: 0.3
   device: auto
   amp: false  # bfloat16 autocast on CUDA
   deterministic: true  # deterministic torch algorithms

@@ -65,7 +65,8 @@ class PairDataset(Dataset):
 
     def __init__(self, split_dir: str | Path, image_size: int, augment: bool | None = None, seed: int = 0,
                  inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False,
-                 points_grid: int = 0):
+                 points_grid: int = 0, residual_turn_p: float = 0.0, residual_turn_deg: float = 180.0,
+                 colour_p: float = 0.0, colour_strength: float = 0.3):
         self.split_dir = Path(split_dir)
         manifest = verify_split(self.split_dir) if verify else read_manifest(self.split_dir)
         self.split = manifest["split"]
@@ -73,6 +74,8 @@ class PairDataset(Dataset):
         self.augment = self.split == "train" if augment is None else bool(augment)
         self.seed, self.inplane_p, self.background_p = seed, inplane_p, background_p
         self.canonical = bool(canonical)
+        self.residual_turn_p, self.residual_turn_deg = float(residual_turn_p), float(residual_turn_deg)
+        self.colour_p, self.colour_strength = float(colour_p), float(colour_strength)
         self.points_grid = int(points_grid)
         if self.points_grid and self.image_size % self.points_grid:
             raise ValueError(f"points_grid={points_grid} must divide image_size={image_size}")
@@ -140,8 +143,13 @@ class PairDataset(Dataset):
         """(query, reference) perturbations of pair ``index``: drawn from (seed, epoch, index) or stored."""
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, index])
-            return (aug.draw_perturbation(rng, self.inplane_p, self.background_p, self.kinds),
-                    aug.draw_perturbation(rng, self.inplane_p, self.background_p, self.kinds))
+            query, ref = (aug.draw_perturbation(rng, self.inplane_p, self.background_p, self.kinds),
+                          aug.draw_perturbation(rng, self.inplane_p, self.background_p, self.kinds))
+            if self.residual_turn_p > 0:  # drawn last, so p = 0 leaves every other draw as it was
+                query = aug.with_residual_turn(rng, query, self.residual_turn_p, self.residual_turn_deg)
+            if self.colour_p > 0:
+                query, ref = (aug.with_colour_gain(rng, side, self.colour_p, self.colour_strength) for side in (query, ref))
+            return query, ref
         p = self.pairs
         return tuple(aug.Perturbation(float(p[f"{side}_theta_deg"][index]), int(p[f"{side}_bg"][index]),
                                       int(p[f"{side}_bg_seed"][index])) for side in ("query", "ref"))
@@ -160,15 +168,17 @@ class PairDataset(Dataset):
         :class:`CanonicalTurn` measured on each image as given (:meth:`given_image`)."""
         perturbations = self.perturbations(index, epoch)
         views = (int(self.pairs["query"][index]), int(self.pairs["ref"][index]))
-        return tuple(CANONICAL.turn_deg(self.given_image(v, p.theta_deg)) for v, p in zip(views, perturbations))
+        return tuple(CANONICAL.turn_deg(self.given_image(v, p.theta_deg, aug.apply_colour_gain(
+            decode_view(self.view_bytes(v)), p.colour_gain))) for v, p in zip(views, perturbations))
 
     def _image(self, view: int, perturbation: aug.Perturbation
                ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float, tuple | None]:
-        rgba = decode_view(self.view_bytes(view))
+        rgba = aug.apply_colour_gain(decode_view(self.view_bytes(view)), perturbation.colour_gain)
         turn, extra = perturbation.theta_deg, 0.0
         if self.canonical:  # the canonical turn of the image as given, on top of its perturbation
             extra = CANONICAL.turn_deg(self.given_image(view, perturbation.theta_deg, rgba))
             turn = perturbation.theta_deg + extra  # one resampling of the stored view by both turns
+        turn += perturbation.residual_deg  # after the canonical turn: folded into dR like the others
         background = aug.make_background(perturbation.bg_kind, perturbation.bg_seed, self.image_size,
                                          self._process_state()["backgrounds"])
         outline = self.view_outline[self.view_outline_start[view]:self.view_outline_start[view + 1]]

@@ -86,8 +86,9 @@ class ModelConfig:
     fine_depth: int = _f(0, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
-    matcher: Literal["softmax", "sinkhorn"] = _f(
+    matcher: Literal["softmax", "dual_softmax", "sinkhorn"] = _f(
         "softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
+                        "dual_softmax: row softmax times column softmax (LoFTR), mutual matches weigh most | "
                         "Sinkhorn with a dustbin (SuperGlue), confidence = the mass off the dustbin")
     sinkhorn_iters: int = _f(10, 1, 100, "Sinkhorn iterations (model.matcher=sinkhorn)")
     match_context: bool = _f(
@@ -197,6 +198,14 @@ class TrainConfig:
                                                             "help": "per image: in-plane turn U[-180, 180], folded into dR"})
     augment_background_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
                                                                "help": "per image: random background behind the mask"})
+    augment_residual_turn_p: float = field(default=0.0, metadata={
+        "min": 0.0, "max": 1.0, "help": "per pair: the query turned again after its canonical turn (in-plane residuals to learn)"})
+    augment_residual_turn_deg: float = field(default=180.0, metadata={
+        "min": 0.0, "max": 180.0, "help": "the residual turn's range U[-deg, deg]"})
+    augment_colour_p: float = field(default=0.0, metadata={
+        "min": 0.0, "max": 1.0, "help": "per image: the object's RGB scaled by brightness x per-channel gains"})
+    augment_colour_strength: float = field(default=0.3, metadata={
+        "min": 0.0, "max": 0.9, "help": "brightness and each channel gain drawn from U[1 - s, 1 + s]"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})

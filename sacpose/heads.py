@@ -117,6 +117,7 @@ class MatchingHead(nn.Module):
         self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
         self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
         self.sinkhorn_iters = cfg.sinkhorn_iters if cfg.matcher == "sinkhorn" else 0
+        self.dual_softmax = cfg.matcher == "dual_softmax"
         if self.sinkhorn_iters:  # confidence = the assignment's mass off the dustbin
             self.dustbin = nn.Parameter(torch.tensor(1.0))
         else:
@@ -145,9 +146,17 @@ class MatchingHead(nn.Module):
             conf = matchable if self.confidence else torch.ones_like(matchable)
             out["match_log_assign"] = log_assign
         else:
-            match = torch.softmax(logits, dim=-1)
+            if self.dual_softmax:  # P = row softmax x column softmax: a query cell that many others
+                # out-score for its best reference cell keeps little mass (LoFTR, sec. 3.3)
+                log_match = torch.log_softmax(logits, dim=-1) + torch.log_softmax(logits, dim=-2)  # (B, K, K')
+                out["match_log_prob"] = log_match
+                dual = log_match.exp()
+                match = dual / dual.sum(dim=-1, keepdim=True).clamp_min(1e-12)  # rows renormalised for x^R
+                peak = dual.max(dim=-1).values[..., None]  # (B, K, 1) how mutual the best match is
+            else:
+                match = torch.softmax(logits, dim=-1)
+                peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
             x_r = match @ x_ref  # (B, K, 3)
-            peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
             conf = torch.ones_like(x_q[..., 0])
             if self.confidence:
                 out["confidence_logits"] = self.conf(torch.cat([feats, peak], dim=-1))[..., 0]  # (B, K)

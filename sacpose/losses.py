@@ -62,10 +62,13 @@ def match_targets(target_query: torch.Tensor, weight_query: torch.Tensor, target
     return torch.where((best < radius) & (weight_query > 0), index, torch.full_like(index, -1))
 
 
-def match_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of match logits (D, K, K') against reference indices (D, K) (-1 = no match)."""
+def match_loss(logits: torch.Tensor, targets: torch.Tensor, log_prob: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy of match logits (D, K, K') against reference indices (D, K) (-1 = no match);
+    with ``log_prob`` (D, K, K') (dual softmax) the NLL of those log probabilities instead."""
     if not (targets >= 0).any():
         return logits.new_zeros(())
+    if log_prob is not None:
+        return F.nll_loss(log_prob.flatten(0, 1), targets.flatten(), ignore_index=-1)
     return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-1)
 
 
@@ -159,7 +162,7 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
                 seen_by = match_targets(partner, partner_weight, target, weight, dR_gt.mT, cfg.match_radius)
                 match = assignment_loss(out["match_log_assign"], targets, seen_by)
             else:
-                match = match_loss(out["match_logits"], targets)
+                match = match_loss(out["match_logits"], targets, out.get("match_log_prob"))
                 if cfg.matchability_weight > 0 and "confidence_logits" in out:
                     matchability = matchability_loss(out["confidence_logits"], out["match_logits"], targets)
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts

@@ -68,7 +68,9 @@ def main() -> int:
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0
     train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed,
                                inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
-                               canonical=mcfg.canonical_inplane, points_grid=points_grid)
+                               canonical=mcfg.canonical_inplane, points_grid=points_grid,
+                               residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg,
+                               colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength)
     subset = torch.utils.data.Subset(
         make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed, augment=False,
                     canonical=mcfg.canonical_inplane).dataset,

@@ -345,6 +345,26 @@ def test_sinkhorn_matcher_trains_every_parameter_and_weights_cells_by_their_matc
     assert is_rotation(out["dR"])
 
 
+def test_dual_softmax_matcher_trains_every_parameter_and_prefers_mutual_matches():
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, matcher="dual_softmax")
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert losses["match"] > 0 and torch.isfinite(losses["loss"]) and params_without_grad(model) == []
+    model.eval()
+    b = make_batch(2, cfg.image_size)
+    out = model(b["query"], b["ref"], reconstruct=False)
+    log_prob = out["match_log_prob"]  # (B, M, N): row softmax times column softmax
+    expected = torch.log_softmax(out["match_logits"], -1) + torch.log_softmax(out["match_logits"], -2)
+    assert torch.allclose(log_prob, expected, atol=1e-5) and is_rotation(out["dR"])
+    # two query cells that both point at reference cell 0: the column softmax splits its mass
+    logits = torch.full((1, 2, 2), -5.0)
+    logits[0, :, 0] = 5.0
+    dual = (torch.log_softmax(logits, -1) + torch.log_softmax(logits, -2)).exp()
+    assert torch.allclose(dual[0, :, 0], torch.tensor([0.5, 0.5]), atol=1e-3)
+
+
 def test_match_context_matches_the_reference_cells_refined_by_the_query():
     """With model.match_context the reference cells matched against carry what they found in the
     query: the same reference image gives other match features beside another query image."""
