@@ -91,7 +91,7 @@ model:
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   fine_depth: 0  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0)
   match_tau: 0.05  # temperature of the cosine match logits (points=match)
-  matcher: softmax  # points=match: softmax (row softmax, confidence MLP) | sinkhorn (dustbin optimal transport, confidence = mass off the dustbin)
+  matcher: dual_softmax  # points=match: softmax (row softmax, confidence MLP) | dual_softmax (row x column softmax, LoFTR; confidence MLP) | sinkhorn (dustbin optimal transport, confidence = mass off the dustbin)
   sinkhorn_iters: 10  # Sinkhorn iterations (matcher=sinkhorn)
   match_context: false  # points=match: match against the reference cells refined with the query as their reference (both sides see the other)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
@@ -113,7 +113,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 14  # 7938 steps of 16 pairs: 22 min on 2 cores (a step costs 0.95x the previous default's)
+  epochs: 12  # 6804 steps of 16 pairs: about 22 min on a slower 2-core machine, so make repro fits 30 min (14 epochs: 0.3 deg better on val, 4 min longer)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
@@ -126,7 +126,7 @@ train:
   workers: 0  # DataLoader workers; on 2 CPU cores the model, not decoding, is the cost
   augment_inplane_p: 0.5  # per image: in-plane turn U[-180, 180], folded into dR (with model.canonical_inplane the canonical turn, measured on the turned image, undoes it up to resampling)
   augment_background_p: 0.5  # per image: random background behind the mask
-  augment_residual_turn_p: 0.0  # per pair: the query turned again after its canonical turn, U[-deg, deg], so the in-plane residuals the shading leaves are learned
+  augment_residual_turn_p: 0.3  # per pair: the query turned again after its canonical turn, U[-deg, deg], so the in-plane residuals the shading leaves are learned (with dual_softmax 2.5 deg better on unseen categories: docs/probes.md)
   augment_residual_turn_deg: 180.0
   augment_colour_p: 0.0  # per image: the object's RGB times brightness x per-channel gains U[1 - s, 1 + s], before the canonical turn is measured
   augment_colour_strength: 0.3

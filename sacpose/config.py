@@ -87,7 +87,7 @@ class ModelConfig:
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
     matcher: Literal["softmax", "dual_softmax", "sinkhorn"] = _f(
-        "softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
+        "dual_softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
                         "dual_softmax: row softmax times column softmax (LoFTR), mutual matches weigh most | "
                         "Sinkhorn with a dustbin (SuperGlue), confidence = the mass off the dustbin")
     sinkhorn_iters: int = _f(10, 1, 100, "Sinkhorn iterations (model.matcher=sinkhorn)")
@@ -181,7 +181,7 @@ class TrainConfig:
     """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
 
     seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=14, metadata={"min": 1, "max": 100_000})
+    epochs: int = field(default=12, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=1e-3, metadata={"min": 0.0, "max": 1.0})
@@ -198,7 +198,7 @@ class TrainConfig:
                                                             "help": "per image: in-plane turn U[-180, 180], folded into dR"})
     augment_background_p: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0,
                                                                "help": "per image: random background behind the mask"})
-    augment_residual_turn_p: float = field(default=0.0, metadata={
+    augment_residual_turn_p: float = field(default=0.3, metadata={
         "min": 0.0, "max": 1.0, "help": "per pair: the query turned again after its canonical turn (in-plane residuals to learn)"})
     augment_residual_turn_deg: float = field(default=180.0, metadata={
         "min": 0.0, "max": 180.0, "help": "the residual turn's range U[-deg, deg]"})
