@@ -134,8 +134,8 @@ def main() -> None:
     plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
     subjects = {preset + suffix: Subject(preset, kw, *plan)
                 for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
-    # What `make repro` trains (params.yaml); the previous CPU default (the wSVD about the origin;
-    # its lr does not change a step's cost); the one before (matches between the 4x4 tokens, L_rec
+    # What `make repro` trains (params.yaml); the previous CPU default (the row-softmax matcher; the
+    # residual turns are the loader's and do not change a step's cost); the one before (matches between the 4x4 tokens, L_rec
     # and its decoder on); and that one with the paper's ray points, without the depth-supervised
     # losses (the default before those).
     params = load_params(PARAMS)
@@ -143,8 +143,8 @@ def main() -> None:
                                      replace(params.loss, rec_weight=1.0, match_weight=5.0))
     subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
     subjects["previous default"] = Subject(
-        "params.yaml", {"svd_centre": False}, *plans["default"],
-        model=SACPose(replace(params.model, svd_centre=False), params.loss))
+        "params.yaml", {"matcher": "softmax"}, *plans["default"],
+        model=SACPose(replace(params.model, matcher="softmax"), params.loss))
     subjects["token matches"] = Subject(
         "params.yaml", {"match_grid": 0}, *plans["default"], model=SACPose(previous_model, previous_loss))
     subjects["params.yaml+points=ray"] = Subject(

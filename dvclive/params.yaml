@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 14
+  epochs: 12
   batch_size: 16
   optimizer: adamw
   lr: 0.001
@@ -13,6 +13,10 @@ train:
   workers: 0
   augment_inplane_p: 0.5
   augment_background_p: 0.5
+  augment_residual_turn_p: 0.3
+  augment_residual_turn_deg: 180.0
+  augment_colour_p: 0.0
+  augment_colour_strength: 0.3
   device: auto
   amp: false
   deterministic: true
@@ -51,7 +55,7 @@ model:
   match_grid: 8
   fine_depth: 0
   match_tau: 0.05
-  matcher: softmax
+  matcher: dual_softmax
   sinkhorn_iters: 10
   match_context: false
   pe_freqs: 6
