@@ -96,6 +96,7 @@ model:
   match_context: false  # points=match: match against the reference cells refined with the query as their reference (both sides see the other)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
+  test_time_views: given  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored): chordal mean of the answers
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
@@ -130,6 +131,8 @@ train:
   augment_residual_turn_deg: 180.0
   augment_colour_p: 0.0  # per image: the object's RGB times brightness x per-channel gains U[1 - s, 1 + s], before the canonical turn is measured
   augment_colour_strength: 0.3
+  augment_mirror_p: 0.0  # per pair: both images mirrored left-right, dR -> F dR F with F = diag(-1, 1, 1): a mirrored object
+  ema_decay: 0.0  # > 0: an exponential moving average of the weights is scored each epoch and saved as the model
   device: auto
   amp: false  # bfloat16 autocast on CUDA
   deterministic: true  # deterministic torch algorithms

@@ -24,7 +24,7 @@ import torch
 from pipeline.cli import path_field, run_stage
 from pipeline.config import to_mapping
 from pipeline.files import write_atomic
-from pipeline.loader import make_loader
+from pipeline.loader import augment_options, make_loader
 from pipeline.params import Params, section_digest
 from sacpose.checkpoint import save_model
 from sacpose.model import SACPose
@@ -101,11 +101,8 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
     rank, world = distributed_context()
     seed_everything(cfg.seed, cfg.deterministic)
     train_loader = make_loader(paths.shards / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
-                               seed=cfg.seed, rank=rank, world_size=world, inplane_p=cfg.augment_inplane_p,
-                               background_p=cfg.augment_background_p, canonical=params.model.canonical_inplane,
-                               points_grid=params.model.points_grid if params.loss.geometry_weight > 0 else 0,
-                               residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg,
-                               colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength)
+                               seed=cfg.seed, rank=rank, world_size=world,
+                               **augment_options(cfg, params.model, params.model.points_grid if params.loss.geometry_weight > 0 else 0))
     val_loader = make_loader(paths.shards / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
                              rank=0, world_size=1, canonical=params.model.canonical_inplane) if (paths.shards / "val" / "manifest.json").is_file() else None
     train_eval_loader = make_train_eval_loader(paths.shards / "train", params)

@@ -96,6 +96,10 @@ class ModelConfig:
                     "with the query as their reference (LoFTR: both sides see the other), not their own features; "
                     "inference then runs the correspondence module in both directions")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
+    test_time_views: Literal["given", "swap", "mirror_swap"] = _f(
+        "given", help="inference: the pair as given | also the reference as query, inverted (one pass in both "
+                      "directions, 1.1x) | also both mirrored left-right, unmirrored by F dR F (2.2x): the chordal "
+                      "mean of the answers")
 
     def __post_init__(self):
         if self.image_size % self.patch_size:
@@ -206,6 +210,10 @@ class TrainConfig:
         "min": 0.0, "max": 1.0, "help": "per image: the object's RGB scaled by brightness x per-channel gains"})
     augment_colour_strength: float = field(default=0.3, metadata={
         "min": 0.0, "max": 0.9, "help": "brightness and each channel gain drawn from U[1 - s, 1 + s]"})
+    augment_mirror_p: float = field(default=0.0, metadata={
+        "min": 0.0, "max": 1.0, "help": "per pair: both inputs mirrored left-right, dR -> F dR F (a mirrored object)"})
+    ema_decay: float = field(default=0.0, metadata={
+        "min": 0.0, "max": 0.99999, "help": "exponential moving average of the weights, saved and scored instead; 0 = off"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})

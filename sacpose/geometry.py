@@ -215,8 +215,22 @@ def weighted_svd_rotation(x_src: torch.Tensor, x_dst: torch.Tensor,
         return _OrthogonalFactor.apply(H, eps).to(x_src.dtype)
 
 
+def chordal_mean(rotations: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(K, ..., 3, 3) rotations -> (..., 3, 3) their chordal L2 mean: the rotation nearest (Frobenius)
+    to sum_k w_k R_k, i.e. U diag(1, 1, det(U V^T)) V^T of its SVD (Hartley et al., rotation averaging).
+    ``weights`` (K, ...) non-negative or None (uniform)."""
+    _check_tail(rotations, (3, 3), "chordal_mean", "rotations")
+    w = torch.ones(rotations.shape[:-2], dtype=torch.float64, device=rotations.device) if weights is None \
+        else weights.double()
+    M = (w[..., None, None] * rotations.double()).sum(dim=0)  # (..., 3, 3)
+    U, _, Vh = torch.linalg.svd(M)
+    det = torch.where(torch.linalg.det(U @ Vh) < 0, -1.0, 1.0).to(M.dtype)
+    sign = torch.stack([torch.ones_like(det), torch.ones_like(det), det], -1)  # (..., 3)
+    return ((U * sign[..., None, :]) @ Vh).to(rotations.dtype)
+
+
 __all__ = [
-    "angular_error_deg", "axis_angle_to_matrix", "matrix_to_axis_angle", "matrix_to_quaternion",
+    "angular_error_deg", "chordal_mean", "axis_angle_to_matrix", "matrix_to_axis_angle", "matrix_to_quaternion",
     "matrix_to_rotation_6d", "quaternion_to_matrix", "random_rotations", "rot_z",
     "rotation_6d_to_matrix", "skew", "weighted_svd_rotation",
 ]

@@ -23,6 +23,7 @@ from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
+from .geometry import chordal_mean
 from .heads import build_pose_head
 from .interaction import FeatureInteraction, swap_pair
 from .keypoints import build_keypoint_extractor
@@ -33,6 +34,8 @@ from .preprocess import image_to_float, mask_to_float
 from .rope import positions_to_uv
 
 log = logging.getLogger(__name__)
+# F dR F for F = diag(-1, 1, 1) flips the sign of the entries that mix x with y or z
+_MIRROR_SIGNS = torch.tensor([[1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0]])
 
 
 class SACPose(nn.Module):
@@ -101,9 +104,38 @@ class SACPose(nn.Module):
         return out
 
     @torch.no_grad()
+    def estimate(self, query_img: torch.Tensor, ref_img: torch.Tensor, views: str | None = None
+                 ) -> dict[str, torch.Tensor]:
+        """(B, 3, S, S) x 2 -> dR (B, 3, 3) and, where the model has one, mean keypoint confidence (B,):
+        the chordal mean of the answers of ``views`` (default ``model.test_time_views``; one when "given")."""
+        views = self.cfg.test_time_views if views is None else views
+        if views not in ("given", "swap", "mirror_swap"):
+            raise ValueError(f"test-time views {views!r}: expected given, swap or mirror_swap")
+        B = query_img.shape[0]
+        passes = [(query_img, ref_img, False)] + ([(query_img.flip(-1), ref_img.flip(-1), True)]
+                                                   if views == "mirror_swap" else [])
+        rotations, confidences = [], []
+        for query, ref, mirrored in passes:
+            out = self(query, ref, symmetric=views != "given", reconstruct=False)
+            dR = out["dR"]  # (B, 3, 3), or (2B, 3, 3) = [query as query; reference as query]
+            if views != "given":
+                dR = torch.stack([dR[:B], dR[B:].mT])  # (2, B, 3, 3): the reference's answer inverted
+            dR = dR.reshape(-1, B, 3, 3)
+            if mirrored:  # the mirrored scene's rotation is F dR F, F = diag(-1, 1, 1)
+                dR = dR * _MIRROR_SIGNS.to(dR)
+            rotations.append(dR)
+            if "confidence" in out:
+                confidences.append(out["confidence"].mean(-1).reshape(-1, B))
+        rotations = torch.cat(rotations)  # (V, B, 3, 3)
+        result = {"dR": rotations[0] if len(rotations) == 1 else chordal_mean(rotations)}
+        if confidences:
+            result["confidence"] = torch.cat(confidences).mean(0)  # (B,)
+        return result
+
+    @torch.no_grad()
     def predict_rotation(self, query_img: torch.Tensor, ref_img: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) x 2 -> dR (B, 3, 3) mapping query-camera to reference-camera coordinates."""
-        return self(query_img, ref_img, symmetric=False, reconstruct=False)["dR"]
+        return self.estimate(query_img, ref_img)["dR"]
 
     def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Symmetric training step: both images act as query. Returns "loss" and logged terms.

@@ -109,7 +109,7 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
                             "expect an in-plane error up to 180 deg", name, strength, CANONICAL_MIN_STRENGTH)
     query, _ = model_inputs(query_rgba, size, turns[0])
     ref, _ = model_inputs(ref_rgba, size, turns[1])
-    out = model(query[None], ref[None], symmetric=False, reconstruct=False)
+    out = model.estimate(query[None], ref[None])
     confidence = out.get("confidence")
     return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns),
                       float(confidence.mean()) if confidence is not None else float("nan"))

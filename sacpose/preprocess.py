@@ -30,7 +30,6 @@ import cv2
 import numpy as np
 import torch
 
-from .geometry import rot_z
 
 __all__ = [
     "CanonicalTurn", "turn_image", "fold_inplane", "canonical_turn_deg", "canonical_turn_strength", "unfold_turns", "rotation_about", "mask_outline", "square_box", "box_to_output",
@@ -124,8 +123,11 @@ def unfold_turns(dR: np.ndarray, query_turn_deg: float, ref_turn_deg: float) -> 
 
 
 def _rz(theta_deg: float) -> np.ndarray:
-    """:func:`sacpose.geometry.rot_z` of ``theta_deg`` degrees as a (3, 3) float64 array."""
-    return rot_z(torch.tensor(np.deg2rad(theta_deg), dtype=torch.float64)).numpy()
+    """:func:`sacpose.geometry.rot_z` of ``theta_deg`` degrees as a (3, 3) float64 array, in numpy:
+    the loader builds four a pair, and a torch call per 3x3 was 6 % of its time."""
+    t = np.deg2rad(theta_deg)
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def fold_inplane(R: np.ndarray, theta_deg: float) -> np.ndarray:

@@ -20,6 +20,7 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from .config import TrainConfig
@@ -100,9 +101,11 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
         if param.requires_grad:
             (no_decay if param.ndim <= 1 or "embed" in name or "query" in name else decay).append(param)
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    # fused: one kernel over all parameters; on a 2-core CPU the per-tensor foreach step was 10 % of a
+    # training step (15 ms of 159), fused takes a sixth of that (bench/model.py)
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(groups, lr=cfg.lr)
-    return torch.optim.AdamW(groups, lr=cfg.lr)
+        return torch.optim.Adam(groups, lr=cfg.lr, fused=True)
+    return torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
 
 
 def make_schedule(optimizer, cfg: TrainConfig, steps_per_epoch: int) -> torch.optim.lr_scheduler.LambdaLR:
@@ -120,6 +123,13 @@ def make_schedule(optimizer, cfg: TrainConfig, steps_per_epoch: int) -> torch.op
 
 
 # --- checkpoints ---------------------------------------------------------------------------
+
+def make_ema(model: torch.nn.Module, decay: float) -> AveragedModel | None:
+    """An exponential moving average of ``model``'s weights (and buffers), or None for ``decay`` 0."""
+    if decay <= 0:
+        return None
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
 
 def save_checkpoint(path: Path, **state) -> None:
     """Atomic save: a kill mid-write leaves the previous checkpoint intact."""
@@ -184,22 +194,24 @@ def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict) -> Non
 
 
 @torch.no_grad()
-def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torch.device) -> dict[str, np.ndarray]:
-    """Per-pair predictions on ``loader``: errors (deg), gt angles (deg), dR_pred, confidence."""
+def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torch.device,
+                    views: str | None = None) -> dict[str, np.ndarray]:
+    """Per-pair predictions on ``loader``: errors (deg), gt angles (deg), dR_pred, confidence
+    (``views``: the test-time views, default the model's ``test_time_views``)."""
     module = model.module if hasattr(model, "module") else model
     was_training = module.training
     module.eval()
     parts: dict[str, list] = {"error_deg": [], "gt_angle_deg": [], "dR_pred": [], "confidence": [], "pair_id": []}
     for batch in loader:
         batch = to_device(batch, device)
-        out = module(batch["query"], batch["ref"], symmetric=False, reconstruct=False)
+        out = module.estimate(batch["query"], batch["ref"], views)
         dR_gt = batch["dR"].to(out["dR"].dtype)
         eye = torch.eye(3, dtype=dR_gt.dtype, device=dR_gt.device).expand_as(dR_gt)
         parts["error_deg"].append(angular_error_deg(dR_gt, out["dR"]).cpu())
         parts["gt_angle_deg"].append(angular_error_deg(eye, dR_gt).cpu())
         parts["dR_pred"].append(out["dR"].cpu())
         conf = out.get("confidence")
-        parts["confidence"].append(conf.mean(-1).cpu() if conf is not None else torch.full((len(dR_gt),), float("nan")))
+        parts["confidence"].append(conf.cpu() if conf is not None else torch.full((len(dR_gt),), float("nan")))
         parts["pair_id"].append(torch.as_tensor(batch["pair_id"]).cpu())
     module.train(was_training)
     if not parts["error_deg"]:
@@ -228,9 +240,13 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     steps_per_epoch = equal_steps(len(train_loader), world, device)
     schedule = make_schedule(optimizer, cfg, steps_per_epoch)
     start_epoch, step = 0, 0
+    ema = make_ema(model, cfg.ema_decay)
+    scored = model if ema is None else ema.module  # what is scored per epoch and returned
     state = load_checkpoint(checkpoint, fingerprint)
     if state is not None:
         model.load_state_dict(state["model"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         start_epoch, step = state["epoch"] + 1, state["step"]
@@ -257,6 +273,8 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             schedule.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             seen += len(batch["dR"])
             bar.update(1)
@@ -274,7 +292,8 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
         for name, loader in (("train_eval", train_eval_loader), ("val", val_loader)):
             if loader is None or rank != 0:
                 continue
-            scores = summarise_errors(rotation_errors(model, loader, device)["error_deg"])
+            # the pair as given: the curve tracks learning; evaluate scores the model's test-time views
+            scores = summarise_errors(rotation_errors(scored, loader, device, views="given")["error_deg"])
             if live is not None:
                 for key in ("mae_deg", "acc15", "acc30"):
                     if scores[key] is not None:
@@ -286,7 +305,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             finished = epoch == cfg.epochs - 1 or bool(cfg.max_steps and step >= cfg.max_steps)
             save_checkpoint(checkpoint, model=model.state_dict(), optimizer=optimizer.state_dict(),
                             schedule=schedule.state_dict(), epoch=epoch, step=step, fingerprint=fingerprint,
-                            finished=finished)
+                            finished=finished, **({} if ema is None else {"ema": ema.state_dict()}))
         if on_epoch is not None and rank == 0:
             on_epoch(epoch, summary)
         if world > 1:
@@ -294,4 +313,6 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     bar.close()
     if world > 1:
         check_replicas_identical(model)  # cheap, and a silent desync would waste a whole run
+    if ema is not None:
+        model.load_state_dict(scored.state_dict())  # the averaged weights are the trained model
     return model

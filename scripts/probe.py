@@ -19,11 +19,11 @@ from pathlib import Path
 import torch
 import yaml
 
-from pipeline.loader import make_loader
+from pipeline.loader import augment_options, make_loader
 from pipeline.params import load_params
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose
-from sacpose.training import make_optimizer, make_schedule, rotation_errors, seed_everything, to_device
+from sacpose.training import make_ema, make_optimizer, make_schedule, rotation_errors, seed_everything, to_device
 
 
 def parse_value(text: str):
@@ -67,10 +67,7 @@ def main() -> int:
     seed_everything(cfg.seed, cfg.deterministic)
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0
     train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed,
-                               inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
-                               canonical=mcfg.canonical_inplane, points_grid=points_grid,
-                               residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg,
-                               colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength)
+                               **augment_options(cfg, mcfg, points_grid))
     subset = torch.utils.data.Subset(
         make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed, augment=False,
                     canonical=mcfg.canonical_inplane).dataset,
@@ -87,11 +84,13 @@ def main() -> int:
     from dataclasses import replace
     schedule = make_schedule(optimizer, replace(cfg, epochs=epochs, max_steps=args.steps), steps_per_epoch)
     curve, step, start = [], 0, time.perf_counter()
+    ema = make_ema(model, cfg.ema_decay)
 
     def evaluate():
         row = {"step": step, "seconds": round(time.perf_counter() - start, 1)}
         for name, loader in fixed.items():
-            s = summarise_errors(rotation_errors(model, loader, torch.device("cpu"))["error_deg"])
+            s = summarise_errors(rotation_errors(model if ema is None else ema.module, loader, torch.device("cpu"),
+                                                   views="given")["error_deg"])
             row[f"{name}_mae"], row[f"{name}_acc30"], row[f"{name}_acc15"] = s["mae_deg"], s["acc30"], s["acc15"]
         curve.append(row)
         logging.info("%s", row)
@@ -109,6 +108,8 @@ def main() -> int:
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             schedule.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             if step % 50 == 0:
                 logging.info("step %d %s", step, {k: round(float(v), 3) for k, v in losses.items()})
@@ -120,7 +121,7 @@ def main() -> int:
     if args.save:
         from pipeline.config import to_mapping
         from sacpose.checkpoint import save_model
-        save_model(args.save, model, to_mapping(params), probe=args.name)
+        save_model(args.save, model if ema is None else ema.module, to_mapping(params), probe=args.name)
     out = Path("probes") / f"{args.name}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps, "curve": curve}, indent=1))

@@ -214,3 +214,25 @@ def test_centred_wsvd_recovers_a_rotation_whatever_the_shift_between_the_two_poi
     centred = G.weighted_svd_rotation(x, y, w, centre=True)
     assert torch.allclose(centred, R.double(), atol=1e-5)
     assert G.angular_error_deg(G.weighted_svd_rotation(x, y, w), R.double()).min() > 1.0  # the shift biases the plain fit
+
+
+# ----------------------------------------------------------------------------- rotation averaging
+
+def test_chordal_mean_of_one_rotation_and_of_symmetric_perturbations_is_that_rotation():
+    R = rots(8, seed=3)
+    assert torch.allclose(G.chordal_mean(R[None]), R, atol=1e-10)
+    turn = G.axis_angle_to_matrix(torch.randn(8, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) * 0.3)
+    pair = torch.stack([R @ turn, R @ turn.mT])  # R turned by +w and by -w about one axis
+    assert torch.allclose(G.chordal_mean(pair), R, atol=1e-10)
+    assert is_rotation(G.chordal_mean(torch.stack([R, rots(8, seed=5), rots(8, seed=6)])))
+
+
+def test_chordal_mean_weights_and_reflection():
+    R, S = rots(6, seed=7), rots(6, seed=8)
+    weights = torch.stack([torch.ones(6), torch.zeros(6)])
+    assert torch.allclose(G.chordal_mean(torch.stack([R, S]), weights), R, atol=1e-10)
+    near = G.chordal_mean(torch.stack([R, S]), torch.stack([torch.full((6,), 0.9), torch.full((6,), 0.1)]))
+    assert (G.angular_error_deg(near, R) < G.angular_error_deg(near, S)).all()
+    # two opposite half turns sum to a matrix of negative determinant: the result is still a rotation
+    flip = G.axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]], dtype=torch.float64))
+    assert is_rotation(G.chordal_mean(torch.stack([flip, torch.eye(3, dtype=torch.float64)[None]])))

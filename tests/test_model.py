@@ -151,6 +151,27 @@ def test_ablation_switch_builds_and_trains(name, model_kw, loss_kw):
         assert torch.equal(model(b["query"], b["ref"])["confidence"], torch.ones(2, cfg.num_keypoints))
 
 
+def test_test_time_views_are_inverse_and_mirror_consistent():
+    """model.test_time_views: "given" is the forward pass's answer; "swap" averages it with the
+    reference-as-query answer inverted, so swapping the images inverts the estimate; "mirror_swap"
+    adds the mirrored pair, so mirroring the images gives F dR F."""
+    torch.manual_seed(0)
+    model = SACPose(TINY, TINY_LOSS).eval()
+    b = make_batch(3, TINY.image_size, seed=4)
+    q, r = b["query"], b["ref"]
+    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
+    given = model(q, r, symmetric=False, reconstruct=False)["dR"]
+    assert torch.equal(model.estimate(q, r)["dR"], given)
+    for views in ("swap", "mirror_swap"):
+        model.cfg = replace(TINY, test_time_views=views)
+        dR = model.estimate(q, r)["dR"]
+        assert is_rotation(dR) and not torch.allclose(dR, given, atol=1e-4)
+        assert torch.allclose(model.estimate(r, q)["dR"], dR.mT, atol=1e-5)
+        mirrored = model.estimate(q.flip(-1), r.flip(-1))["dR"]
+        assert torch.allclose(mirrored, F @ dR @ F, atol=1e-5) == (views == "mirror_swap")
+    model.cfg = TINY
+
+
 def test_random_keypoints_are_fixed_in_eval_and_fresh_in_training():
     model = SACPose(replace(TINY, keypoints="random"), TINY_LOSS)
     b = make_batch(1, TINY.image_size)

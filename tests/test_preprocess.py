@@ -246,3 +246,10 @@ def test_canonical_turn_strength_tells_shading_from_flat_colour(caplog):
         assert "canonical-turn strength" not in caplog.text
         predict(model, shaded, flat)
     assert "reference image: its shading barely shows" in caplog.text
+
+
+def test_the_loaders_numpy_rz_is_geometry_rot_z():
+    from sacpose.geometry import rot_z
+    from sacpose.preprocess import _rz
+    for theta in (-179.0, -90.0, -12.5, 0.0, 33.0, 90.0, 180.0):
+        assert np.allclose(_rz(theta), rot_z(torch.tensor(np.deg2rad(theta), dtype=torch.float64)).numpy(), atol=1e-15)
