@@ -96,7 +96,7 @@ model:
   match_context: false  # points=match: match against the reference cells refined with the query as their reference (both sides see the other)
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
-  test_time_views: given  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored): chordal mean of the answers
+  test_time_views: mirror_swap  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored, unmirrored): the chordal mean of the answers; 1.1 deg better on unseen categories than given (docs/probes.md)
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
@@ -144,6 +144,7 @@ evaluate:
   thresholds_deg: [15.0, 30.0]
   angle_bin_deg: 15.0
   baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
+  workers: 0  # processes of the SIFT baseline (the same answers for any number); 0 = one per core
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
   linemod:  # LINEMOD in BOP format (README: Real images); off while root is null
     root: null  # the BOP dataset folder, e.g. /data/bop/lm

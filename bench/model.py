@@ -62,8 +62,8 @@ class Subject:
     """One variant under measurement: its model, a one-pair input and a training batch."""
 
     def __init__(self, preset: str, overrides: dict, train_batch: int, infer_calls: int, train_calls: int,
-                 model: SACPose | None = None):
-        self.preset, self.overrides, self.train_batch = preset, overrides, train_batch
+                 model: SACPose | None = None, fused: bool = True):
+        self.preset, self.overrides, self.train_batch, self.fused = preset, overrides, train_batch, fused
         self.infer_calls, self.train_calls = infer_calls, train_calls
         if model is None:  # a regression ablation has no points for the depth-supervised losses
             cfg = model_preset(preset, **overrides)
@@ -88,11 +88,12 @@ class Subject:
         opt.step()
 
     def time_round(self) -> None:
-        """A few timed calls of each; a fresh AdamW per round (its state is freed afterwards)."""
+        """A few timed calls of each; a fresh AdamW per round (its state is freed afterwards): fused as
+        sacpose.training.make_optimizer builds it, or the per-tensor foreach step of earlier defaults."""
         self.infer()  # warm-up
         for _ in range(self.infer_calls):
             self.latency_s.append(timed(self.infer))
-        opt = torch.optim.AdamW(self.model.parameters(), lr=1e-6)
+        opt = torch.optim.AdamW(self.model.parameters(), lr=1e-6, **({"fused": True} if self.fused else {"foreach": True}))
         self.train_step(opt)  # warm-up, allocates the optimizer state
         for _ in range(self.train_calls):
             self.step_s.append(timed(lambda: self.train_step(opt)))
@@ -134,8 +135,8 @@ def main() -> None:
     plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
     subjects = {preset + suffix: Subject(preset, kw, *plan)
                 for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
-    # What `make repro` trains (params.yaml); the previous CPU default (the row-softmax matcher; the
-    # residual turns are the loader's and do not change a step's cost); the one before (matches between the 4x4 tokens, L_rec
+    # What `make repro` trains (params.yaml); the previous CPU default (one answer per pair instead of
+    # the four of test_time_views=mirror_swap, and the per-tensor AdamW step); the one before (matches between the 4x4 tokens, L_rec
     # and its decoder on); and that one with the paper's ray points, without the depth-supervised
     # losses (the default before those).
     params = load_params(PARAMS)
@@ -143,8 +144,8 @@ def main() -> None:
                                      replace(params.loss, rec_weight=1.0, match_weight=5.0))
     subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
     subjects["previous default"] = Subject(
-        "params.yaml", {"matcher": "softmax"}, *plans["default"],
-        model=SACPose(replace(params.model, matcher="softmax"), params.loss))
+        "params.yaml", {"test_time_views": "given"}, *plans["default"],
+        model=SACPose(replace(params.model, test_time_views="given"), params.loss), fused=False)
     subjects["token matches"] = Subject(
         "params.yaml", {"match_grid": 0}, *plans["default"], model=SACPose(previous_model, previous_loss))
     subjects["params.yaml+points=ray"] = Subject(

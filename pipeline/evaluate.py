@@ -18,11 +18,16 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -44,6 +49,7 @@ from sacpose.training import resolve_device, rotation_errors
 log = logging.getLogger("pipeline.evaluate")
 SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
 SIFT_SIZE = 224  # SIFT gets the protocol's crop size, not the small model input: its best chance
+SIFT_CHUNK = 64  # pairs per task of the SIFT processes
 MODEL_NAME = "sacpose"
 
 
@@ -98,16 +104,40 @@ def sift_view(dataset: PairDataset, view: int, theta_deg: float):
     return rgb, mask[0].numpy() > 0.5, K_crop
 
 
-def run_sift(dataset: PairDataset, seed: int) -> MethodResult:
+def sift_pairs(dataset: PairDataset, seed: int, indices: Sequence[int]) -> tuple[np.ndarray, int]:
+    """SIFT's dR (len(indices), 3, 3) for pairs ``indices`` and how many fell back to identity.
+    RANSAC is seeded per pair, so any split of the pairs over processes gives the same answers."""
+    cv2.setNumThreads(1)  # one pair at a time per process; the processes are the parallelism
     sift = SiftBaseline(seed=seed)
-    dR, fallbacks, start = np.empty((len(dataset), 3, 3)), 0, time.perf_counter()
-    for i in tqdm(range(len(dataset)), desc=f"sift {dataset.split}", unit="pair", disable=None):
-        p_query, p_ref = dataset.perturbations(i)
+    dR, fallbacks = np.empty((len(indices), 3, 3)), 0
+    for k, i in enumerate(indices):
+        p_query, p_ref = dataset.perturbations(int(i))
         q, q_mask, K_q = sift_view(dataset, int(dataset.pairs["query"][i]), p_query.theta_deg)
         r, r_mask, K_r = sift_view(dataset, int(dataset.pairs["ref"][i]), p_ref.theta_deg)
         result = sift(q, r, K_q, K_r, q_mask, r_mask)
-        dR[i], fallbacks = result.dR, fallbacks + result.fallback
-    return MethodResult(dR, fallbacks=fallbacks, seconds=time.perf_counter() - start)
+        dR[k], fallbacks = result.dR, fallbacks + result.fallback
+    return dR, fallbacks
+
+
+def run_sift(dataset: PairDataset, seed: int, workers: int = 0, solve=sift_pairs) -> MethodResult:
+    """The SIFT baseline on every pair, over ``workers`` processes (0: one per core; 1: this one);
+    ``solve(dataset, seed, indices)`` answers one chunk of pairs (module level, so it pickles)."""
+    workers = min(workers or os.cpu_count() or 1, max(1, len(dataset) // SIFT_CHUNK))
+    chunks = [c for c in np.array_split(np.arange(len(dataset)), max(1, len(dataset) // SIFT_CHUNK)) if len(c)]
+    start, parts = time.perf_counter(), []
+    bar = tqdm(total=len(dataset), desc=f"sift {dataset.split}", unit="pair", disable=None)
+    if workers <= 1:
+        for chunk in chunks:
+            parts.append(solve(dataset, seed, chunk))
+            bar.update(len(chunk))
+    else:  # spawn: a forked child of a process that ran OpenCV's thread pool can deadlock
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for chunk, part in zip(chunks, pool.map(solve, [dataset] * len(chunks), [seed] * len(chunks), chunks)):
+                parts.append(part)
+                bar.update(len(chunk))
+    bar.close()
+    dR = np.concatenate([p[0] for p in parts]) if parts else np.empty((0, 3, 3))
+    return MethodResult(dR, fallbacks=sum(p[1] for p in parts), seconds=time.perf_counter() - start)
 
 
 def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device) -> MethodResult:
@@ -149,7 +179,7 @@ def predict_methods(split_dir: Path, models: dict[str, SACPose], params: Params,
     if "canonical" in params.evaluate.baselines:
         methods["canonical"] = run_canonical(dataset)
     if "sift" in params.evaluate.baselines:
-        methods["sift"] = run_sift(dataset, params.evaluate.seed)
+        methods["sift"] = run_sift(dataset, params.evaluate.seed, params.evaluate.workers)
     return dataset, dR_gt, methods
 
 

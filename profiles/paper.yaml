@@ -38,6 +38,7 @@ model:
   points: ray  # the paper's x^Q = normalise([x, y, pseudo-depth])
   keypoint_encoder: false  # the paper has none (the CPU default adds one: RoPE alone puts no position into the values)
   match_grid: 0  # correspondences between the keypoints themselves (the CPU default matches on the stem's finer map)
+  test_time_views: given  # one pass, as the paper scores (the CPU default averages four answers)
 
 loss:
   rec_weight: 1.0  # the paper's L_rec (the CPU default drops it)

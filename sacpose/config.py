@@ -97,7 +97,7 @@ class ModelConfig:
                     "inference then runs the correspondence module in both directions")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
     test_time_views: Literal["given", "swap", "mirror_swap"] = _f(
-        "given", help="inference: the pair as given | also the reference as query, inverted (one pass in both "
+        "mirror_swap", help="inference: the pair as given | also the reference as query, inverted (one pass in both "
                       "directions, 1.1x) | also both mirrored left-right, unmirrored by F dR F (2.2x): the chordal "
                       "mean of the answers")
 
@@ -169,7 +169,8 @@ PRESETS: dict[str, dict[str, object]] = {
     # without the keypoint encoder and with the plain SVD gradient: tests/test_params.py)
     "croco_vitb": dict(image_size=224, patch_embed="linear", canonical_inplane=False, embed_dim=768, depth=12,
                        num_heads=12, interaction_depth=3, interaction_heads=8, keypoints="learned",
-                       correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray", match_grid=0),
+                       correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray", match_grid=0,
+                       test_time_views="given"),
 }
 
 

@@ -9,6 +9,7 @@ from pipeline import evaluate
 from pipeline.loader import PairDataset, make_loader
 from pipeline.params import parse_params
 from sacpose.model import SACPose
+from sacpose.preprocess import fold_inplane
 from sacpose.training import rotation_errors
 from tests.synthetic_views import build_packed
 from tests.tiny import TINY_LOSS, TINY_MODEL
@@ -68,6 +69,25 @@ def test_sift_uses_each_views_stored_intrinsics(packed, monkeypatch):
     dataset.view_K[0] = dataset.view_K[0] @ np.diag([2.0, 2.0, 1.0])  # twice the focal length
     _, _, K_long = evaluate.sift_view(dataset, 0, 0.0)
     assert np.isclose(K_long[0, 0], 2 * K_crop[0, 0]) and np.isclose(K_long[1, 1], 2 * K_crop[1, 1])
+
+
+def pair_numbered_answers(dataset, seed, indices):
+    """A stand-in for evaluate.sift_pairs whose answer names its pair: Rz(pair index + seed degrees)."""
+    turns = [fold_inplane(np.eye(3), float(i) + seed) for i in indices]
+    return np.stack(turns), sum(int(i) % 2 for i in indices)
+
+
+def test_sift_over_processes_gives_the_serial_answers_in_pair_order(packed, monkeypatch):
+    monkeypatch.setattr(evaluate, "SIFT_CHUNK", 3)  # several chunks even on the small test split
+    dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
+    expected = pair_numbered_answers(dataset, 5, range(len(dataset)))
+    for workers in (1, 2):
+        result = evaluate.run_sift(dataset, seed=5, workers=workers, solve=pair_numbered_answers)
+        assert np.array_equal(result.dR, expected[0]) and result.fallbacks == expected[1]
+    # the real solver in spawned processes: the same answers as in this one
+    serial, parallel = (evaluate.run_sift(dataset, seed=0, workers=w) for w in (1, 2))
+    assert len(serial.dR) == len(dataset) and np.array_equal(serial.dR, parallel.dR)
+    assert serial.fallbacks == parallel.fallbacks
 
 
 @pytest.mark.parametrize("bin_deg", [15.0, 10.0])

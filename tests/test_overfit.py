@@ -5,7 +5,7 @@
 mask and resized as the loader does (`sacpose.preprocess.prepare_view`), with each patch's surface
 point from the rendered depth (`patch_surface_points`, for L_geo and L_match); the model of
 params.yaml (dense keypoints, and again with learned ones) trains for at most 300 CPU steps and must bring the pairs' mean rotation error (eval
-mode, `predict_rotation`, query side only) below 10 degrees.
+mode, `estimate` of the pair as given, query side only: the memorised pairs, not their mirror images) below 10 degrees.
 
 What an inconsistency does here (checked by patching the code once, not kept as tests):
 - the reversed direction of symmetric training given dR instead of dR^T: the error stalls at
@@ -95,7 +95,7 @@ def fixed_pairs(grid: int = IMAGE_SIZE // 16) -> dict[str, torch.Tensor]:
 
 def eval_error(model: SACPose, batch) -> float:
     model.eval()
-    err = angular_error_deg(model.predict_rotation(batch["query"], batch["ref"]), batch["dR"]).mean()
+    err = angular_error_deg(model.estimate(batch["query"], batch["ref"], views="given")["dR"], batch["dR"]).mean()
     model.train()
     return float(err)
 

@@ -16,7 +16,8 @@ TINY_SIZES = dict(image_size=32, embed_dim=32, depth=1, num_heads=2, interaction
                   n_kpt=8, keypoint_depth=1, keypoint_heads=2, correspondence_depth=1, correspondence_heads=2,
                   decoder_dim=16)
 TINY_MODEL = ModelConfig(**TINY_SIZES, patch_embed="linear", canonical_inplane=False, keypoints="learned",
-                         points="ray", keypoint_encoder=True, match_grid=0)
+                         points="ray", keypoint_encoder=True, match_grid=0,
+                         test_time_views="given")
 TINY_LOSS = LossConfig(geometry_weight=0.0, match_weight=0.0, rec_weight=1.0)  # the paper's L_rec, so its decoder too
 
 
