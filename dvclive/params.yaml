@@ -17,6 +17,8 @@ train:
   augment_residual_turn_deg: 180.0
   augment_colour_p: 0.0
   augment_colour_strength: 0.3
+  augment_mirror_p: 0.0
+  ema_decay: 0.0
   device: auto
   amp: false
   deterministic: true
@@ -59,3 +61,4 @@ model:
   sinkhorn_iters: 10
   match_context: false
   pe_freqs: 6
+  test_time_views: mirror_swap
