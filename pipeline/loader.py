@@ -53,7 +53,7 @@ from pipeline import augment as aug
 from pipeline.shards import (binary_column, decode_png, decode_view, open_table, read_manifest,
                              verify_split)
 from pipeline.shards import decode_depth_crop
-from sacpose.geometry import angular_error_deg
+from sacpose.geometry import angular_error_deg, mirror_points, mirror_rotation
 from sacpose.preprocess import CanonicalTurn, fold_inplane, patch_surface_points, prepare_view, turn_image
 
 
@@ -228,7 +228,6 @@ class PairDataset(Dataset):
 
 
 MIRROR_STREAM = 0x6D6972  # "mir": the mirror draw's own stream key
-_FLIP_X = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
 
 
 def mirror_sample(sample: dict, points_grid: int) -> dict:
@@ -245,9 +244,9 @@ def mirror_sample(sample: dict, points_grid: int) -> dict:
         out[key] = torch.flip(sample[key], dims=(-1,))  # (C, H, W): columns reversed
     for side in ("query", "ref") if "query_points" in sample else ():
         points = sample[f"{side}_points"].reshape(points_grid, points_grid, 3).flip(1)  # (g, g, 3) columns reversed
-        out[f"{side}_points"] = (points * torch.tensor([-1.0, 1.0, 1.0])).reshape(-1, 3)
+        out[f"{side}_points"] = mirror_points(points).reshape(-1, 3)
         out[f"{side}_points_weight"] = sample[f"{side}_points_weight"].reshape(points_grid, points_grid).flip(1).reshape(-1)
-    out["dR"] = _FLIP_X @ sample["dR"] @ _FLIP_X
+    out["dR"] = mirror_rotation(sample["dR"])
     return out
 
 

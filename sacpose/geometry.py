@@ -29,7 +29,7 @@ def _check_tail(x: torch.Tensor, tail: tuple[int, ...], name: str, what: str) ->
 
 def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotation -> (..., 6): its first two columns [R[:, 0], R[:, 1]]."""
-    _check_tail(R, (3, 3), "matrix_to_rotation_6d", "R")
+    _check_tail(R, (3, 3), "matrix_to_rotation_6d", "mirror_points", "mirror_rotation", "R")
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
@@ -65,6 +65,23 @@ def rot_z(theta: torch.Tensor) -> torch.Tensor:
     o, z = torch.ones_like(theta), torch.zeros_like(theta)
     rows = [torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)]
     return torch.stack(rows, dim=-2)
+
+
+def mirror_rotation(R: torch.Tensor) -> torch.Tensor:
+    """The rotation of the scene mirrored left-right: F R F with F = diag(-1, 1, 1) (OpenCV x right).
+
+    (..., 3, 3) -> (..., 3, 3), again a rotation by the same angle; its own inverse. Written as the
+    sign pattern F R F has (the entries that mix x with y or z change sign), not two products.
+    """
+    _check_tail(R, (3, 3), "mirror_rotation", "R")
+    signs = torch.tensor([[1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0]], dtype=R.dtype, device=R.device)
+    return R * signs
+
+
+def mirror_points(x: torch.Tensor) -> torch.Tensor:
+    """Points of the scene mirrored left-right: x (OpenCV: right) negated. (..., 3) -> (..., 3)."""
+    _check_tail(x, (3,), "mirror_points", "x")
+    return x * torch.tensor([-1.0, 1.0, 1.0], dtype=x.dtype, device=x.device)
 
 
 def skew(v: torch.Tensor) -> torch.Tensor:

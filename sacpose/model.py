@@ -23,7 +23,7 @@ from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
-from .geometry import chordal_mean
+from .geometry import chordal_mean, mirror_rotation
 from .heads import build_pose_head
 from .interaction import FeatureInteraction, swap_pair
 from .keypoints import build_keypoint_extractor
@@ -34,8 +34,6 @@ from .preprocess import image_to_float, mask_to_float
 from .rope import positions_to_uv
 
 log = logging.getLogger(__name__)
-# F dR F for F = diag(-1, 1, 1) flips the sign of the entries that mix x with y or z
-_MIRROR_SIGNS = torch.tensor([[1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0]])
 
 
 class SACPose(nn.Module):
@@ -122,7 +120,7 @@ class SACPose(nn.Module):
                 dR = torch.stack([dR[:B], dR[B:].mT])  # (2, B, 3, 3): the reference's answer inverted
             dR = dR.reshape(-1, B, 3, 3)
             if mirrored:  # the mirrored scene's rotation is F dR F, F = diag(-1, 1, 1)
-                dR = dR * _MIRROR_SIGNS.to(dR)
+                dR = mirror_rotation(dR)
             rotations.append(dR)
             if "confidence" in out:
                 confidences.append(out["confidence"].mean(-1).reshape(-1, B))

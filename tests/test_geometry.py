@@ -236,3 +236,21 @@ def test_chordal_mean_weights_and_reflection():
     # two opposite half turns sum to a matrix of negative determinant: the result is still a rotation
     flip = G.axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]], dtype=torch.float64))
     assert is_rotation(G.chordal_mean(torch.stack([flip, torch.eye(3, dtype=torch.float64)[None]])))
+
+
+def test_mirror_rotation_is_the_rotation_of_the_mirrored_scene():
+    """F R F (F = diag(-1, 1, 1)): mirroring the points and the rotation commutes with applying it,
+    the result is a rotation by the same angle, and mirroring twice is the identity."""
+    R = G.random_rotations(64, torch.Generator().manual_seed(3), dtype=torch.float64)
+    x = torch.randn(64, 10, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    M = G.mirror_rotation(R)
+    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    assert torch.allclose(M, F @ R @ F, atol=1e-12)
+    assert torch.allclose(G.mirror_points(x @ R.mT), G.mirror_points(x) @ M.mT, atol=1e-12)
+    assert torch.allclose(torch.linalg.det(M), torch.ones(64, dtype=torch.float64), atol=1e-10)
+    assert torch.allclose(G.angular_error_deg(torch.eye(3, dtype=torch.float64).expand_as(M), M),
+                          G.angular_error_deg(torch.eye(3, dtype=torch.float64).expand_as(R), R), atol=1e-6)
+    assert torch.equal(G.mirror_rotation(M), R)
+    assert not torch.allclose(M, R, atol=1e-3)
+    with pytest.raises(ValueError, match="mirror_rotation"):
+        G.mirror_rotation(torch.zeros(3, 4))
