@@ -29,7 +29,7 @@ def _check_tail(x: torch.Tensor, tail: tuple[int, ...], name: str, what: str) ->
 
 def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotation -> (..., 6): its first two columns [R[:, 0], R[:, 1]]."""
-    _check_tail(R, (3, 3), "matrix_to_rotation_6d", "mirror_points", "mirror_rotation", "R")
+    _check_tail(R, (3, 3), "matrix_to_rotation_6d", "R")
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
@@ -248,6 +248,6 @@ def chordal_mean(rotations: torch.Tensor, weights: Optional[torch.Tensor] = None
 
 __all__ = [
     "angular_error_deg", "chordal_mean", "axis_angle_to_matrix", "matrix_to_axis_angle", "matrix_to_quaternion",
-    "matrix_to_rotation_6d", "quaternion_to_matrix", "random_rotations", "rot_z",
+    "matrix_to_rotation_6d", "mirror_points", "mirror_rotation", "quaternion_to_matrix", "random_rotations", "rot_z",
     "rotation_6d_to_matrix", "skew", "weighted_svd_rotation",
 ]
