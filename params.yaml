@@ -110,6 +110,7 @@ loss:
   geometry_weight: 10.0  # L_geo: x^Q, x^R against the rendered surface points (needs model.points=object|match and render.save_depth); 0 = off
   match_weight: 10.0  # L_match (x2 the previous 5: matching is what limits the model, docs/probes.md): cross-entropy of the match logits against the rendered correspondences (points=match)
   match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
+  match_sigma: 0.0  # > 0: L_match targets a Gaussian of this sigma (world units) over the reference keypoints near the true point, not the nearest alone
   matchability_weight: 0.0  # points=match: > 0 trains the confidence by BCE towards the probability of the true match (0 where none is) instead of alpha log c
 
 train:

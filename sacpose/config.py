@@ -156,6 +156,8 @@ class LossConfig:
         10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
     match_weight: float = _f(10.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
     match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
+    match_sigma: float = _f(0.0, 0.0, 2.0, "> 0: L_match's target for a matched query keypoint is a Gaussian (this sigma, world "
+                                            "units) over the reference keypoints' distances, not the nearest one alone")
     matchability_weight: float = _f(
         0.0, 0.0, 1e3, "model.points=match: > 0 trains the confidence by BCE towards the probability its soft match "
                        "gives the true reference cell (0 where none is true) instead of by alpha log c")

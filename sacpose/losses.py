@@ -62,11 +62,29 @@ def match_targets(target_query: torch.Tensor, weight_query: torch.Tensor, target
     return torch.where((best < radius) & (weight_query > 0), index, torch.full_like(index, -1))
 
 
-def match_loss(logits: torch.Tensor, targets: torch.Tensor, log_prob: torch.Tensor | None = None) -> torch.Tensor:
+def soft_match_targets(target_query: torch.Tensor, target_ref: torch.Tensor, weight_ref: torch.Tensor,
+                       dR_gt: torch.Tensor, hard: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Match distributions (D, K, K') over the reference keypoints: exp(-d^2 / 2 sigma^2) of each
+    one's distance d to the moved query surface point, normalised, for the query keypoints that have
+    a hard match (``hard`` (D, K) >= 0, :func:`match_targets`); zero rows elsewhere. A near miss on
+    the surface then costs less than a far one (the soft x^R averages the same neighbours)."""
+    dist = torch.cdist(target_query @ dR_gt.mT, target_ref)  # (D, K, K')
+    logits = (-dist.square() / (2.0 * sigma * sigma)).masked_fill(weight_ref[:, None, :] <= 0, float("-inf"))
+    return torch.softmax(logits, dim=-1).nan_to_num(0.0) * (hard >= 0)[..., None].to(dist)
+
+
+def match_loss(logits: torch.Tensor, targets: torch.Tensor, log_prob: torch.Tensor | None = None,
+               soft_targets: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of match logits (D, K, K') against reference indices (D, K) (-1 = no match);
-    with ``log_prob`` (D, K, K') (dual softmax) the NLL of those log probabilities instead."""
+    with ``log_prob`` (D, K, K') (dual softmax) the NLL of those log probabilities instead; with
+    ``soft_targets`` (D, K, K') (:func:`soft_match_targets`) the cross-entropy against those
+    distributions over the rows that have a match."""
     if not (targets >= 0).any():
         return logits.new_zeros(())
+    if soft_targets is not None:
+        log_p = log_prob if log_prob is not None else torch.log_softmax(logits, dim=-1)  # (D, K, K')
+        rows = targets >= 0  # (D, K)
+        return -(soft_targets * log_p.clamp_min(-1e4)).sum(-1)[rows].mean()
     if log_prob is not None:
         return F.nll_loss(log_prob.flatten(0, 1), targets.flatten(), ignore_index=-1)
     return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=-1)
@@ -162,7 +180,9 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
                 seen_by = match_targets(partner, partner_weight, target, weight, dR_gt.mT, cfg.match_radius)
                 match = assignment_loss(out["match_log_assign"], targets, seen_by)
             else:
-                match = match_loss(out["match_logits"], targets, out.get("match_log_prob"))
+                soft = (soft_match_targets(target, partner, partner_weight, dR_gt, targets, cfg.match_sigma)
+                        if cfg.match_sigma > 0 else None)
+                match = match_loss(out["match_logits"], targets, out.get("match_log_prob"), soft)
                 if cfg.matchability_weight > 0 and "confidence_logits" in out:
                     matchability = matchability_loss(out["confidence_logits"], out["match_logits"], targets)
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts

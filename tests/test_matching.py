@@ -40,3 +40,30 @@ def test_matchability_loss_is_lowest_at_the_soft_match_probability_of_the_true_c
     best = torch.stack([torch.logit(p_true), torch.tensor(-20.0)])[None]  # (1, 2)
     for shift in (-1.0, 1.0):
         assert matchability_loss(best, logits, targets) < matchability_loss(best + shift, logits, targets)
+
+
+def test_soft_match_targets_peak_at_the_true_neighbour_and_spread_with_sigma():
+    """loss.match_sigma: each matched query keypoint's target is a distribution over the reference
+    keypoints, highest at the nearest to its moved surface point, narrowing to it as sigma -> 0;
+    unmatched query keypoints and masked reference keypoints get none."""
+    from sacpose.geometry import random_rotations
+    from sacpose.losses import match_loss, match_targets, soft_match_targets
+    gen = torch.Generator().manual_seed(5)
+    R = random_rotations(2, gen)  # (2, 3, 3)
+    query = 0.4 * torch.randn(2, 6, 3, generator=gen)
+    ref = query @ R.mT + 0.01 * torch.randn(2, 6, 3, generator=gen)  # the same points seen from the reference
+    ref_weight = torch.ones(2, 6)
+    ref_weight[1, 2] = 0  # a reference keypoint off the object
+    query[0, 5] += 3.0  # a query keypoint far from every reference point: no match
+    hard = match_targets(query, torch.ones(2, 6), ref, ref_weight, R, radius=0.15)
+    assert hard[0, 5] == -1 and hard[1, 2] == -1 and hard[0, 0] == 0
+    wide, narrow = (soft_match_targets(query, ref, ref_weight, R, hard, s) for s in (0.3, 0.01))
+    matched = hard >= 0
+    assert torch.allclose(wide.sum(-1)[matched], torch.ones(int(matched.sum())), atol=1e-5)
+    assert wide[~matched].abs().max() == 0 and wide[1, :, 2].abs().max() == 0
+    assert torch.equal(wide.argmax(-1)[matched], hard[matched])
+    assert (narrow.max(-1).values[matched] > 0.999).all() and (wide.max(-1).values[matched] < 0.99).all()
+    # the loss of logits that put all mass on the true neighbour beats logits one place off
+    logits = torch.full((2, 6, 6), -8.0).scatter(-1, hard.clamp_min(0)[..., None], 8.0)
+    shifted = torch.full((2, 6, 6), -8.0).scatter(-1, (hard.clamp_min(0)[..., None] + 1) % 6, 8.0)
+    assert match_loss(logits, hard, soft_targets=narrow) < 0.01 < 1.0 < match_loss(shifted, hard, soft_targets=narrow)
