@@ -10,6 +10,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
+  workers: 0  # processes building the procedural set; 0 = one per core (the same files for any number)
   lvis_annotations: null  # Objaverse-LVIS category -> uids JSON; set: source is a Zero123 views_release root (README)
 
 render:

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import csv
 import logging
+import multiprocessing
+import os
 import re
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -188,6 +191,17 @@ def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
     return _row(obj.object_id, obj.category, source, source, sha, mesh, normalising_transform(mesh))
 
 
+def _build_procedural_object(task: tuple[str, int, int, Path]) -> dict:
+    """(category, index, seed, out_dir) -> the object's GLB written and its index row."""
+    category, i, seed, out_dir = task
+    object_id = f"{category}_{i:04d}"
+    mesh = procedural.make_object(category, seed, object_id)
+    path = out_dir / category / f"{object_id}.glb"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, mesh.export(file_type="glb"))
+    return _row(object_id, category, f"procedural:{category}/{i}", path.as_posix(), sha256_file(path), mesh, np.eye(4))
+
+
 def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     """Generate the embedded set as GLB files under ``out_dir``; one index row per object."""
     # An empty list means every category and every extra family (the assemblies); a list names
@@ -199,17 +213,17 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
                            f"available: {', '.join(sorted({**procedural.CATEGORIES, **procedural.EXTRA_FAMILIES}))}")
     categories = sorted(wanted - set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.CATEGORIES)
     families = sorted(wanted & set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.EXTRA_FAMILIES)
-    rows = []
     jobs = [(c, i) for c in categories for i in range(config.objects_per_category)]
     jobs += [(family, i) for family in families for i in range(config.assemblies)]
-    for category, i in tqdm(jobs, desc="meshes", unit="obj", disable=None):
-        object_id = f"{category}_{i:04d}"
-        mesh = procedural.make_object(category, config.seed, object_id)
-        path = out_dir / category / f"{object_id}.glb"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(path, mesh.export(file_type="glb"))
-        rows.append(_row(object_id, category, f"procedural:{category}/{i}", path.as_posix(),
-                         sha256_file(path), mesh, np.eye(4)))
+    tasks = [(category, i, config.seed, out_dir) for category, i in jobs]
+    workers = min(config.workers or os.cpu_count() or 1, max(1, len(tasks) // 8))  # a process pays its start-up
+    progress = dict(total=len(tasks), desc="meshes", unit="obj", disable=None)
+    if workers <= 1:
+        rows = [_build_procedural_object(task) for task in tqdm(tasks, **progress)]
+    else:  # each object depends only on (seed, its id): the same files in any process, in job order
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            rows = list(tqdm(pool.map(_build_procedural_object, tasks, chunksize=16), **progress))
+        log.info("meshes: %d procedural objects built over %d processes", len(rows), workers)
     return rows
 
 

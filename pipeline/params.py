@@ -41,6 +41,8 @@ class MeshesConfig:
     # Files above this size are rejected rather than loaded (protects the render workers).
     max_file_mb: float = field(default=256.0, metadata={"min": 0.001})
     max_faces: int = field(default=2_000_000, metadata={"min": 1})
+    # Processes that build the procedural set; 0 = one per core (the same files for any number).
+    workers: int = field(default=0, metadata={"min": 0, "max": 256})
     # Objaverse-LVIS annotation file (category -> uids). When set, `source` is a Zero123
     # views_release root (one folder of NNN.png + NNN.npy per uid), `categories`,
     # `objects_per_category` and `seed` choose its uids, and render.backend must be views_release.

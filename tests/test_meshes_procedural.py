@@ -136,3 +136,18 @@ def test_assemblies_are_added_on_request_and_vary(tmp_path):
                                                                  assemblies=3), tmp_path / "none")] == ["mug"]
     assert sum(r["category"] == "assembly" for r in build_procedural(
         MeshesConfig(objects_per_category=1, assemblies=2), tmp_path / "all")) == 2
+
+
+def test_procedural_set_is_the_same_built_over_processes(tmp_path):
+    """meshes.workers: the objects built over two processes are the serial build's, byte for byte,
+    in the same order."""
+    from pipeline.meshsets import build_procedural
+    from pipeline.params import MeshesConfig
+    config = dict(categories=("mug", "chair", "assembly"), objects_per_category=6, assemblies=6)
+    serial = build_procedural(MeshesConfig(workers=1, **config), tmp_path / "serial")
+    parallel = build_procedural(MeshesConfig(workers=2, **config), tmp_path / "parallel")
+    assert len(serial) == 18
+    assert [r["object_id"] for r in parallel] == [r["object_id"] for r in serial]
+    assert [r["sha256"] for r in parallel] == [r["sha256"] for r in serial]
+    strip = lambda r: {k: v for k, v in r.items() if k != "mesh_path"}  # noqa: E731
+    assert [strip(r) for r in parallel] == [strip(r) for r in serial]
