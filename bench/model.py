@@ -1,7 +1,8 @@
 """Cost of the SAC-Pose model: parameters, MACs per pair, CPU inference latency and train step time.
 
 Variants: the `default` and `croco_vitb` presets, each also with the ablations keypoints=dense,
-regression=dense and regression=global. The default preset, measured in the same run, is the
+regression=dense and regression=global; params.yaml's model, also with its training step compiled
+(train.compile; the first step, which compiles, is reported apart). The default preset, measured in the same run, is the
 baseline of every ratio. MACs are counted with torch.utils.flop_counter.FlopCounterMode
 (MACs = FLOPs / 2; matmuls, convolutions and attention) for
   - inference: predict_rotation on one pair (both images encoded, query side regressed, no decoder),
@@ -32,6 +33,7 @@ from dataclasses import replace  # noqa: E402
 
 from pipeline.params import load_params  # noqa: E402
 from sacpose import LossConfig, SACPose, model_preset, random_rotations  # noqa: E402
+from sacpose.training import LossModule  # noqa: E402
 
 ABLATIONS = {"": {}, "+keypoints=dense": dict(keypoints="dense"),
              "+regression=dense": dict(regression="dense"), "+regression=global": dict(regression="global")}
@@ -62,7 +64,7 @@ class Subject:
     """One variant under measurement: its model, a one-pair input and a training batch."""
 
     def __init__(self, preset: str, overrides: dict, train_batch: int, infer_calls: int, train_calls: int,
-                 model: SACPose | None = None, fused: bool = True):
+                 model: SACPose | None = None, fused: bool = True, compiled: bool = False):
         self.preset, self.overrides, self.train_batch, self.fused = preset, overrides, train_batch, fused
         self.infer_calls, self.train_calls = infer_calls, train_calls
         if model is None:  # a regression ablation has no points for the depth-supervised losses
@@ -75,6 +77,9 @@ class Subject:
         self.one, self.batch = make_batch(1, S), make_batch(train_batch, S, grid)
         self.latency_s: list[float] = []
         self.step_s: list[float] = []
+        # train.compile: the step through torch.compile as sacpose.training.compile_step builds it
+        self.losses = torch.compile(LossModule(self.model), dynamic=False) if compiled else self.model.compute_losses
+        self.compile_s: float | None = None if not compiled else 0.0
 
     def infer(self) -> None:
         self.model.eval()
@@ -82,7 +87,7 @@ class Subject:
 
     def train_step(self, opt: torch.optim.Optimizer) -> None:
         self.model.train()
-        losses = self.model.compute_losses(self.batch)
+        losses = self.losses(self.batch)
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         opt.step()
@@ -94,7 +99,9 @@ class Subject:
         for _ in range(self.infer_calls):
             self.latency_s.append(timed(self.infer))
         opt = torch.optim.AdamW(self.model.parameters(), lr=1e-6, **({"fused": True} if self.fused else {"foreach": True}))
-        self.train_step(opt)  # warm-up, allocates the optimizer state
+        warm_up = timed(lambda: self.train_step(opt))  # allocates the optimizer state (and compiles, once)
+        if self.compile_s == 0.0:
+            self.compile_s = warm_up
         for _ in range(self.train_calls):
             self.step_s.append(timed(lambda: self.train_step(opt)))
         self.model.zero_grad(set_to_none=True)
@@ -114,7 +121,8 @@ class Subject:
                 "cpu_latency_ms_per_pair_median": 1e3 * statistics.median(self.latency_s),
                 "train_batch": self.train_batch, "train_step_s": step,
                 "train_step_s_median": statistics.median(self.step_s), "train_pairs_per_s": self.train_batch / step,
-                "timed_calls": {"inference": len(self.latency_s), "train_step": len(self.step_s)}}
+                "timed_calls": {"inference": len(self.latency_s), "train_step": len(self.step_s)},
+                **({} if self.compile_s is None else {"first_step_s_with_compile": self.compile_s})}
 
 
 def timed(fn) -> float:
@@ -143,6 +151,8 @@ def main() -> None:
     previous_model, previous_loss = (replace(params.model, match_grid=0, svd_centre=False),
                                      replace(params.loss, rec_weight=1.0, match_weight=5.0))
     subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
+    subjects["params.yaml+compile"] = Subject("params.yaml", {"train.compile": "always"}, *plans["default"],
+                                              model=SACPose(params.model, params.loss), compiled=True)
     subjects["previous default"] = Subject(
         "params.yaml", {"test_time_views": "given"}, *plans["default"],
         model=SACPose(replace(params.model, test_time_views="given"), params.loss), fused=False)
@@ -176,8 +186,7 @@ def main() -> None:
         "variants": variants,
         "croco_vitb_gmacs_by_n_kpt": by_kpt, "paper_gmacs_by_n_kpt": PAPER_GMACS,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+
     print("\n| variant | params (M) | GMACs/pair inf | GMACs/pair train fwd | CPU latency ms/pair "
           "| train step s (batch) | pairs/s | latency x default |\n|---|---|---|---|---|---|---|---|")
     for name, v in variants.items():
@@ -185,8 +194,15 @@ def main() -> None:
               f"{v['gmacs_train_forward_per_pair']:.3f} | {v['cpu_latency_ms_per_pair']:.1f} | "
               f"{v['train_step_s']:.3f} ({v['train_batch']}) | {v['train_pairs_per_s']:.1f} | "
               f"{v['ratio_to_default']['cpu_latency_ms_per_pair']:.1f} |")
+    plain, compiled = variants["params.yaml"], variants["params.yaml+compile"]
+    result["compile_step_ratio_to_params_yaml"] = compiled["train_step_s"] / plain["train_step_s"]
+    print(f"train.compile: a step {result['compile_step_ratio_to_params_yaml']:.2f}x params.yaml's eager one "
+          f"(median {compiled['train_step_s_median'] / plain['train_step_s_median']:.2f}x), "
+          f"first step {compiled['first_step_s_with_compile']:.0f} s")
     print("croco_vitb GMACs by n_kpt (ours vs paper):",
           {n: (round(by_kpt[n], 2), PAPER_GMACS[n]) for n in PAPER_GMACS})
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 

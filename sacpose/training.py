@@ -29,6 +29,12 @@ from .metrics import summarise_errors
 
 log = logging.getLogger(__name__)
 
+# train.compile=auto compiles runs of at least this many steps. On 2 CPU cores a compiled model
+# step takes about 0.83x an eager one (bench/model.py), the loader's share of a step not at all,
+# and a cold compile about 3 minutes: it pays back after roughly 6000 steps, so the default run
+# (6804) gains nothing it could count on. With one thread a compiled step was no faster.
+COMPILE_MIN_STEPS = 10_000
+
 
 class NonFiniteLoss(RuntimeError):
     """Raised when a loss is NaN or infinite, with what is needed to reproduce it."""
@@ -169,6 +175,17 @@ def equal_steps(local_steps: int, world: int, device: torch.device) -> int:
     return int(steps.item())
 
 
+def compile_step(net: torch.nn.Module, cfg: TrainConfig, total_steps: int) -> torch.nn.Module | None:
+    """``torch.compile(net)`` when ``cfg.compile`` asks for it (always, or auto for a run of
+    ``total_steps >= COMPILE_MIN_STEPS``), else None. Static shapes: a batch of another size
+    (an epoch's last, partial one) should run ``net`` itself rather than compile again."""
+    if cfg.compile == "never" or (cfg.compile == "auto" and total_steps < COMPILE_MIN_STEPS):
+        return None
+    log.info("compiling the training step (torch.compile, train.compile=%s): the first step takes about three "
+             "minutes on 2 CPU cores, every later one about 0.83x; train.compile=never runs it eagerly", cfg.compile)
+    return torch.compile(net, dynamic=False)
+
+
 class LossModule(torch.nn.Module):
     """``forward(batch) -> losses``: the unit DistributedDataParallel wraps."""
 
@@ -254,6 +271,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda")
     total_steps = cfg.epochs * steps_per_epoch if not cfg.max_steps else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
     bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=rank != 0 or None)
+    compiled = compile_step(net, cfg, total_steps - step)
     for epoch in range(start_epoch, cfg.epochs):
         if cfg.max_steps and step >= cfg.max_steps:
             break
@@ -264,8 +282,9 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
         seen, tick = 0, time.perf_counter()
         for batch, _ in zip(train_loader, range(steps_per_epoch)):
             batch = to_device(batch, device)
+            forward = compiled if compiled is not None and len(batch["dR"]) == cfg.batch_size else net
             with autocast:
-                losses = net(batch)
+                losses = forward(batch)
             check_finite(losses, step, batch)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()

@@ -23,7 +23,8 @@ from pipeline.loader import augment_options, make_loader
 from pipeline.params import load_params
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose
-from sacpose.training import make_ema, make_optimizer, make_schedule, rotation_errors, seed_everything, to_device
+from sacpose.training import (LossModule, compile_step, make_ema, make_optimizer, make_schedule, rotation_errors,
+                              seed_everything, to_device)
 
 
 def parse_value(text: str):
@@ -96,13 +97,16 @@ def main() -> int:
         logging.info("%s", row)
 
     evaluate()
+    net = LossModule(model)
+    compiled = compile_step(net, cfg, args.steps)
     epoch = 0
     while step < args.steps:
         train_loader.sampler.set_epoch(epoch)
         train_loader.dataset.set_epoch(epoch)
         model.train()
         for batch in train_loader:
-            losses = model.compute_losses(to_device(batch, torch.device("cpu")))
+            forward = compiled if compiled is not None and len(batch["dR"]) == cfg.batch_size else net
+            losses = forward(to_device(batch, torch.device("cpu")))
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

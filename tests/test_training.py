@@ -1,6 +1,7 @@
 """The training loop: resume equals an uninterrupted run, NaN guard, DDP on 2 CPU processes."""
 import os
 import socket
+from dataclasses import replace
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ import torch.multiprocessing as mp
 from torch.utils.data import DataLoader, Dataset
 
 from sacpose.model import SACPose
-from sacpose.training import NonFiniteLoss, TrainConfig, train
+from sacpose.training import COMPILE_MIN_STEPS, LossModule, NonFiniteLoss, TrainConfig, compile_step, train
 from tests.tiny import TINY_LOSS, TINY_MODEL
 
 TINY = TINY_MODEL
@@ -136,6 +137,44 @@ def test_nan_loss_stops_with_step_ids_and_terms(tmp_path):
     model.compute_losses = poisoned
     with pytest.raises(NonFiniteLoss, match=r"step 0: terms .*'rot': nan.*pair_id \[\d+, \d+, \d+, \d+\]"):
         train(model, DataLoader(RandomPairs(), batch_size=4), _cfg(), tmp_path / "last.pt", "fp")
+
+
+def test_compile_auto_only_for_runs_long_enough_to_pay_for_it():
+    net = LossModule(_model())
+    assert compile_step(net, _cfg(compile="auto"), COMPILE_MIN_STEPS - 1) is None
+    assert compile_step(net, _cfg(compile="never"), 10 * COMPILE_MIN_STEPS) is None
+    assert compile_step(net, _cfg(compile="auto"), COMPILE_MIN_STEPS) is not None
+    assert compile_step(net, _cfg(compile="always"), 1) is not None
+
+
+def test_compiled_training_matches_eager_and_runs_a_partial_batch_eagerly(tmp_path, monkeypatch):
+    """train.compile=always: full batches go through torch.compile, an epoch's last partial batch
+    through the eager module (no second compile); the weights end where the eager run's do,
+    up to the rounding of fused kernels."""
+    calls, real_compile = [], torch.compile
+
+    def spy(net, **options):
+        compiled = real_compile(net, **options)
+
+        def forward(batch):
+            calls.append(len(batch["dR"]))
+            return compiled(batch)
+        return forward
+
+    monkeypatch.setattr(torch, "compile", spy)
+
+    def small_model():  # the fewest kernels to compile: no decoder, no keypoint queries
+        torch.manual_seed(0)
+        return SACPose(replace(TINY, keypoints="dense"), replace(TINY_LOSS, rec_weight=0.0))
+
+    loader = DataLoader(RandomPairs(n=10), batch_size=4)  # 4, 4, 2 pairs: three steps an epoch
+    eager = train(small_model(), loader, _cfg(compile="never"), tmp_path / "eager" / "last.pt", "fp")
+    assert calls == []
+    compiled = train(small_model(), loader, _cfg(compile="always"), tmp_path / "compiled" / "last.pt", "fp")
+    assert calls == [4, 4, 4, 4]  # two epochs of two full batches; the partial ones ran eagerly
+    for (name, a), (_, b) in zip(eager.state_dict().items(), compiled.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-3), (name, float((a - b).abs().max()))
+    assert any(not torch.equal(a, b) for a, b in zip(eager.state_dict().values(), small_model().state_dict().values()))
 
 
 def _free_port():
