@@ -103,12 +103,15 @@ class CrossBlock(nn.Module):
     """x = x + MHSA(LN(x)); x = x + MHCA(LN(x), LN(ctx)); x = x + MLP(LN(x)).
 
     Either attention can be switched off (the correspondence ablations 'w/o Self' and 'w/o Cross');
-    a switched-off sublayer is not built, so it has no parameters.
+    a switched-off sublayer is not built, so it has no parameters. ``cross_rope=False`` leaves
+    RoPE out of the cross-attention (positions of two different images: only a prior on where a
+    match lies), keeping it in the self-attention.
     """
 
     def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0,
-                 self_attention: bool = True, cross_attention: bool = True):
+                 self_attention: bool = True, cross_attention: bool = True, cross_rope: bool = True):
         super().__init__()
+        self.cross_rope = cross_rope
         if self_attention:
             self.norm1 = layer_norm(dim)
             self.attn = Attention(dim, num_heads)
@@ -125,5 +128,6 @@ class CrossBlock(nn.Module):
         if self.self_attention:
             x = x + self.attn(self.norm1(x), rope_x)
         if self.cross_attention:
-            x = x + self.cross_attn(self.norm2(x), self.norm_y(ctx), rope_x, rope_ctx)
+            ropes = (rope_x, rope_ctx) if self.cross_rope else (None, None)
+            x = x + self.cross_attn(self.norm2(x), self.norm_y(ctx), *ropes)
         return x + self.mlp(self.norm3(x))

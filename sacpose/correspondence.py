@@ -39,7 +39,7 @@ class CorrespondenceEstimator(nn.Module):
         self.grid = cfg.grid_size
         self.blocks = nn.ModuleList([
             CrossBlock(cfg.embed_dim, cfg.correspondence_heads, cfg.mlp_ratio,
-                       self_attention=cfg.self_attention, cross_attention=cfg.cross_attention)
+                       self_attention=cfg.self_attention, cross_attention=cfg.cross_attention, cross_rope=cfg.cross_rope)
             for _ in range(cfg.correspondence_depth)])
         self.norm = layer_norm(cfg.embed_dim)
         self.rope = RoPE2D(cfg.embed_dim // cfg.correspondence_heads, cfg.rope_base)

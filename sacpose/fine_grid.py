@@ -34,10 +34,11 @@ class FineGrid(nn.Module):
         super().__init__()
         self.grid, self.cells, self.pe_freqs = cfg.grid_size, cfg.match_grid, cfg.pe_freqs
         C = cfg.embed_dim
-        self.mlp = Mlp(stem_width + C + 2 + 4 * cfg.pe_freqs, C, C)
+        self.position = cfg.cell_position
+        self.mlp = Mlp(stem_width + C + (2 + 4 * cfg.pe_freqs if self.position else 0), C, C)
         self.norm = layer_norm(C)
         self.register_buffer("uv", cell_centres(cfg.match_grid), persistent=False)  # (M, 2)
-        self.blocks = nn.ModuleList([CrossBlock(C, cfg.correspondence_heads, cfg.mlp_ratio)
+        self.blocks = nn.ModuleList([CrossBlock(C, cfg.correspondence_heads, cfg.mlp_ratio, cross_rope=cfg.cross_rope)
                                      for _ in range(cfg.fine_depth)])
         if cfg.fine_depth:
             self.rope, self.refine_norm = RoPE2D(C // cfg.correspondence_heads, cfg.rope_base), layer_norm(C)
@@ -47,8 +48,10 @@ class FineGrid(nn.Module):
         B, N, C = tokens.shape
         coarse = tokens.transpose(1, 2).reshape(B, C, self.grid, self.grid)
         up = F.interpolate(coarse, size=self.cells, mode="bilinear", align_corners=False)  # (B, C, g, g)
-        code = positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs).expand(B, -1, -1)  # (B, M, 2 + 4 F)
-        x = torch.cat([stem_map.flatten(2).transpose(1, 2), up.flatten(2).transpose(1, 2), code], dim=-1)
+        parts = [stem_map.flatten(2).transpose(1, 2), up.flatten(2).transpose(1, 2)]  # (B, M, Cs), (B, M, C)
+        if self.position:
+            parts.append(positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs).expand(B, -1, -1))  # (B, M, 2 + 4 F)
+        x = torch.cat(parts, dim=-1)
         return self.norm(self.mlp(x))  # (B, M, C)
 
     def refine(self, query_cells: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ def swap_pair(x: torch.Tensor) -> torch.Tensor:
 class FeatureInteraction(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.blocks = nn.ModuleList([CrossBlock(cfg.embed_dim, cfg.interaction_heads, cfg.mlp_ratio)
+        self.blocks = nn.ModuleList([CrossBlock(cfg.embed_dim, cfg.interaction_heads, cfg.mlp_ratio, cross_rope=cfg.cross_rope)
                                      for _ in range(cfg.interaction_depth)])
         self.rope = RoPE2D(cfg.embed_dim // cfg.interaction_heads, cfg.rope_base)
 

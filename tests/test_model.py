@@ -332,6 +332,40 @@ def test_match_grid_solves_on_the_stem_cells_and_trains_every_parameter():
     assert out["match_logits"].shape == (2, 64, 64) and is_rotation(out["dR"])
 
 
+@pytest.mark.parametrize("cross_rope", [True, False])
+def test_cross_rope_off_makes_cross_attention_blind_to_the_other_images_positions(cross_rope):
+    """model.cross_rope=False: moving the reference's positions changes nothing a query token gets
+    (its own positions still matter, through the self-attention's RoPE)."""
+    from sacpose.attention import CrossBlock
+    from sacpose.rope import RoPE2D, grid_positions
+    torch.manual_seed(0)
+    block, rope = CrossBlock(32, 2, cross_rope=cross_rope), RoPE2D(16)
+    x, ctx, pos = torch.randn(1, 16, 32), torch.randn(1, 16, 32), grid_positions(4, 4)
+    shifted = rope(pos[torch.randperm(16, generator=torch.Generator().manual_seed(1))])  # the same tokens elsewhere
+    with torch.no_grad():
+        moved = (block(x, ctx, rope(pos), rope(pos)) - block(x, ctx, rope(pos), shifted)).abs().max()
+        own = (block(x, ctx, rope(pos), rope(pos)) - block(x, ctx, shifted, rope(pos))).abs().max()
+    assert (moved > 1e-4) if cross_rope else (moved < 1e-6)
+    assert own > 1e-4
+
+
+@pytest.mark.parametrize("cell_position", [True, False])
+def test_cell_features_carry_their_position_only_with_the_cell_code(cell_position):
+    """model.cell_position: with the code, cells of the same stem feature and token context
+    differ by where they are; without it they are the same cell to the matcher."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, cell_position=cell_position)
+    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    stem = torch.randn(1, model.backbone.stem_width(8), 1, 1).expand(1, -1, 8, 8)  # one appearance everywhere
+    tokens = torch.randn(1, 1, cfg.embed_dim).expand(1, cfg.grid_size ** 2, -1)  # one context everywhere
+    cells = model.fine(stem, tokens)  # (1, 64, C)
+    spread = float((cells - cells.mean(1, keepdim=True)).abs().max())
+    assert spread > 1e-2 if cell_position else spread < 1e-5
+    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
+    losses["loss"].backward()
+    assert params_without_grad(model) == [] and torch.isfinite(losses["loss"])
+
+
 def test_fine_blocks_let_a_query_cell_see_the_reference_cells_and_train_every_parameter():
     torch.manual_seed(0)
     cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, fine_depth=1)
