@@ -3,12 +3,15 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 # Extras to install (pyproject.toml): dev for tests; the scheduled retrain uses EXTRAS=s3.
+# `make repro` needs none of them (about 30 s of a fresh install); a venv installed with extras
+# serves it as it is.
 EXTRAS ?= dev,ray
 # The stamp is named by the content of the dependency declarations, not their mtime, so a
 # venv restored from a CI cache into a fresh checkout counts as installed.
 DEPS_HASH := $(shell cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),+,$(EXTRAS))-$(DEPS_HASH)
+PACKAGE := $(if $(EXTRAS),.[$(EXTRAS)],.)
 export PYOPENGL_PLATFORM ?= egl
 # Stage commands say `python`: it must be the venv's.
 export PATH := $(abspath $(VENV))/bin:$(PATH)
@@ -22,11 +25,13 @@ setup: $(STAMP)
 $(STAMP):
 	@bash scripts/system-deps.sh
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
+	$(PY) -m pip install -q -c constraints.txt -e "$(PACKAGE)"
 	@rm -f $(VENV)/.installed*
 	@touch $@
 
-repro: setup
+repro:
+	@if ls $(VENV)/.installed-*-$(DEPS_HASH) >/dev/null 2>&1; then bash scripts/system-deps.sh; \
+	else $(MAKE) --no-print-directory setup EXTRAS=; fi
 	$(VENV)/bin/dvc repro
 	$(PY) scripts/scoreboard.py
 

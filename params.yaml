@@ -91,6 +91,8 @@ model:
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   fine_depth: 0  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0)
+  cross_rope: true  # RoPE on both sides of every cross-attention between the two images; false: they attend without positions (no prior on where a match lies)
+  cell_position: true  # a sinusoidal code of each cell's (u, v) in its feature; false: the cells match by appearance and context alone (the lift keeps its own code)
   match_tau: 0.05  # temperature of the cosine match logits (points=match)
   matcher: dual_softmax  # points=match: softmax (row softmax, confidence MLP) | dual_softmax (row x column softmax, LoFTR; confidence MLP) | sinkhorn (dustbin optimal transport, confidence = mass off the dustbin)
   sinkhorn_iters: 10  # Sinkhorn iterations (matcher=sinkhorn)
@@ -116,7 +118,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 12  # 6804 steps of 16 pairs: about 22 min on a slower 2-core machine, so make repro fits 30 min (14 epochs: 0.3 deg better on val, 4 min longer)
+  epochs: 11  # 6237 steps of 16 pairs: so make repro keeps inside 30 min on a slow pass of a 2-core machine (12 epochs took it to 31 min 44 s; 14: 0.3 deg better on val, 4 min longer)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
@@ -137,6 +139,7 @@ train:
   ema_decay: 0.0  # > 0: an exponential moving average of the weights is scored each epoch and saved as the model
   device: auto
   amp: false  # bfloat16 autocast on CUDA
+  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 6804 steps do not pay back) | always | never
   deterministic: true  # deterministic torch algorithms
   log_every_steps: 10
   max_steps: 0  # stop after this many steps; 0 = all epochs

@@ -85,6 +85,10 @@ class ModelConfig:
                                   "0 = the token grid (sacpose/fine_grid.py)")
     fine_depth: int = _f(0, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
+    cross_rope: bool = _f(True, help="RoPE on both sides of every cross-attention between the two images (interaction, "
+                                     "correspondence, fine cells); False: those attend without positions")
+    cell_position: bool = _f(True, help="a sinusoidal code of each cell's (u, v) in its feature (model.match_grid); "
+                                        "False: cells match by appearance and context alone (the lift keeps its own code)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
     matcher: Literal["softmax", "dual_softmax", "sinkhorn"] = _f(
         "dual_softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
@@ -188,7 +192,7 @@ class TrainConfig:
     """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
 
     seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=12, metadata={"min": 1, "max": 100_000})
+    epochs: int = field(default=11, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=1e-3, metadata={"min": 0.0, "max": 1.0})
@@ -219,6 +223,8 @@ class TrainConfig:
         "min": 0.0, "max": 0.99999, "help": "exponential moving average of the weights, saved and scored instead; 0 = off"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
+    # auto: torch.compile the training step when the run has COMPILE_MIN_STEPS or more steps
+    compile: Literal["auto", "always", "never"] = "auto"
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
     log_every_steps: int = field(default=10, metadata={"min": 1})
     max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})
