@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 12
+  epochs: 11
   batch_size: 16
   optimizer: adamw
   lr: 0.001
@@ -21,6 +21,7 @@ train:
   ema_decay: 0.0
   device: auto
   amp: false
+  compile: auto
   deterministic: true
   log_every_steps: 10
   max_steps: 0
@@ -56,6 +57,8 @@ model:
   points: match
   match_grid: 8
   fine_depth: 0
+  cross_rope: true
+  cell_position: true
   match_tau: 0.05
   matcher: dual_softmax
   sinkhorn_iters: 10
