@@ -39,7 +39,9 @@ def ray_runs(tmp_path_factory):
     (base / "spec.json").write_text(json.dumps(spec))
     command = netns.wrap([sys.executable, str(Path(__file__).with_name("ray_cluster_run.py")),
                           str(base / "spec.json"), str(base / "report.json")])
-    done = subprocess.run(command, env=netns.environment(), capture_output=True, text=True, timeout=300)
+    # a hang still fails; 900 s because the cluster run takes 138 s alone on 2 cores and went past
+    # 300 s beside two training processes (2026-12-17), which a shared CI machine may be running
+    done = subprocess.run(command, env=netns.environment(), capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-6000:]
     report = json.loads((base / "report.json").read_text())
     return {"base": base, "index": index, "config": config, "pool": base / "pool", "pool_manifest": pool_manifest,
