@@ -35,7 +35,7 @@ class MeshesConfig:
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     # Built when `categories` is empty or names "assembly".
-    assemblies: int = field(default=300, metadata={"min": 0, "max": 1_000_000})
+    assemblies: int = field(default=780, metadata={"min": 0, "max": 1_000_000})
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
@@ -60,6 +60,10 @@ class SplitConfig:
     # Categories that only ever train (never drawn or named as unseen), e.g. the procedural "assembly".
     train_only_categories: tuple[str, ...] = ("assembly",)
     val_fraction: float = field(default=0.1, metadata={"min": 0.0, "max": 0.9})
+    # At most this many training objects per seen category (not the train-only ones), drawn with the
+    # seed after validation; the rest are left out of every split. 0 = all. It sets the training mix
+    # apart from `meshes.objects_per_category`, which also sizes the unseen (test) categories.
+    train_objects_per_category: int = field(default=18, metadata={"min": 0})
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=12, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=10, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})

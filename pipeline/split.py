@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     for name, counts in document["counts"].items():
         log.info("%s: %d objects in %d categories (%s)", name, counts["objects"], counts["categories"],
                  ", ".join(document["splits"][name]["categories"]))
+    if document["left_out_objects"]:
+        log.info("left out: %d objects of seen categories beyond split.train_objects_per_category=%d",
+                 document["left_out_objects"], params.split.train_objects_per_category)
     log.info("wrote %s (digest %s)", args.out, document["digest"][:12])
     return 0
 

@@ -3,7 +3,10 @@
 The benchmark question is "does the model generalise to categories it has never seen?",
 so the test split holds whole *categories*; the objects of the remaining (seen)
 categories are divided into train and a seen-category validation set
-(``split.val_fraction`` of each seen category's objects).
+(``split.val_fraction`` of each seen category's objects). ``split.train_objects_per_category``
+caps the training objects of each seen category, so the training mix (few objects of each
+category, many assemblies) is set apart from the unseen categories' size; the objects it leaves
+out are in no split (``left_out_objects`` counts them).
 
 ``data/split.json`` lists, per split, the categories and the sorted object ids with their
 category, plus the ``split`` params that made it and a sha256 digest of the assignment.
@@ -105,20 +108,33 @@ def make_split(rows: Iterable[Mapping[str, Any]], config: SplitConfig) -> dict[s
         n_val = min(int(np.floor(config.val_fraction * len(ids) + 0.5)), len(ids) - 1)
         rng = np.random.default_rng([config.seed, stable_int(f"split/val/{category}")])
         val = set(rng.choice(ids, size=n_val, replace=False).tolist()) if n_val > 0 else set()
-        for i in ids:
-            objects["val" if i in val else "train"][i] = category
+        objects["val"].update({i: category for i in val})
+        train = [i for i in ids if i not in val]
+        if config.train_objects_per_category and category not in config.train_only_categories:
+            train = _capped(train, config.train_objects_per_category, config.seed, category)
+        objects["train"].update({i: category for i in train})
     splits = {name: {"categories": sorted(set(objects[name].values())),
                      "objects": dict(sorted(objects[name].items()))} for name in SPLIT_NAMES}
+    used = sum(len(s["objects"]) for s in splits.values())
     document = {
         "schema_version": SPLIT_SCHEMA_VERSION,
         "params": to_mapping(config),
         "counts": {name: {"categories": len(s["categories"]), "objects": len(s["objects"])}
                    for name, s in splits.items()},
+        "left_out_objects": sum(len(ids) for ids in by_category.values()) - used,
         "splits": splits,
     }
     document["digest"] = split_digest(splits)
     check_split(document)
     return document
+
+
+def _capped(ids: list[str], limit: int, seed: int, category: str) -> list[str]:
+    """``limit`` of ``ids`` (sorted) drawn with a generator of (seed, category); all when there are fewer."""
+    if len(ids) <= limit:
+        return ids
+    rng = np.random.default_rng([seed, stable_int(f"split/train-cap/{category}")])
+    return sorted(rng.choice(ids, size=limit, replace=False).tolist())
 
 
 def split_digest(splits: Mapping[str, Any]) -> str:

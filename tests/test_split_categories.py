@@ -132,3 +132,25 @@ def test_train_only_categories_are_never_unseen_and_do_not_change_the_draw():
         assert "assembly" not in doc["splits"]["test"]["categories"]
     with pytest.raises(SplitError, match="train_only_categories"):
         make_split(rows, SplitConfig(test_categories=("assembly", "mug"), train_only_categories=("assembly",)))
+
+
+def test_train_objects_per_category_caps_seen_training_objects_only():
+    rows = ROWS + index_rows({"assembly": 12})
+    full = make_split(rows, SplitConfig(test_categories=("lamp",), val_fraction=0.2, seed=2,
+                                        train_only_categories=("assembly",), train_objects_per_category=0))
+    capped = make_split(rows, SplitConfig(test_categories=("lamp",), val_fraction=0.2, seed=2,
+                                          train_only_categories=("assembly",), train_objects_per_category=3))
+    f, c = full["splits"], capped["splits"]
+    assert c["test"] == f["test"] and c["val"] == f["val"]  # unseen categories and validation untouched
+    train = c["train"]["objects"]
+    per_category = {cat: sum(v == cat for v in train.values()) for cat in c["train"]["categories"]}
+    assert per_category == {"assembly": 10, "bench": 3, "car": 3, "chair": 3, "mug": 3}  # the family is not capped
+    assert set(train) <= set(f["train"]["objects"])  # a subset of the uncapped training objects
+    assert capped["left_out_objects"] == len(f["train"]["objects"]) - len(train) > 0 and full["left_out_objects"] == 0
+    again = make_split(rows, SplitConfig(test_categories=("lamp",), val_fraction=0.2, seed=2,
+                                              train_only_categories=("assembly",), train_objects_per_category=3))
+    assert again["digest"] == capped["digest"]  # deterministic
+    check_split(capped)
+    roomy = make_split(rows, SplitConfig(test_categories=("lamp",), val_fraction=0.2, seed=2,
+                                         train_only_categories=("assembly",), train_objects_per_category=100))
+    assert roomy["splits"] == f  # a cap above every category's count changes nothing
