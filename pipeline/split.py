@@ -36,8 +36,11 @@ def main(argv=None) -> int:
         log.info("%s: %d objects in %d categories (%s)", name, counts["objects"], counts["categories"],
                  ", ".join(document["splits"][name]["categories"]))
     if document["left_out_objects"]:
-        log.info("left out: %d objects of seen categories beyond split.train_objects_per_category=%d",
-                 document["left_out_objects"], params.split.train_objects_per_category)
+        # A warning, not info: the cap suits the embedded set (assemblies carry the training), and a
+        # mesh set of your own trains on every object only with the cap off.
+        log.warning("left out: %d objects of seen categories beyond split.train_objects_per_category=%d "
+                    "(0 trains on every object)", document["left_out_objects"],
+                    params.split.train_objects_per_category)
     log.info("wrote %s (digest %s)", args.out, document["digest"][:12])
     return 0
 

@@ -154,3 +154,14 @@ def test_train_objects_per_category_caps_seen_training_objects_only():
     roomy = make_split(rows, SplitConfig(test_categories=("lamp",), val_fraction=0.2, seed=2,
                                          train_only_categories=("assembly",), train_objects_per_category=100))
     assert roomy["splits"] == f  # a cap above every category's count changes nothing
+
+
+def test_split_stage_warns_when_the_cap_leaves_objects_out(tmp_path, caplog):
+    index, params, out = tmp_path / "index.parquet", tmp_path / "params.yaml", tmp_path / "split.json"
+    _write_index(index, ROWS)
+    params.write_text(yaml.safe_dump({"split": {"test_categories": ["lamp"], "train_objects_per_category": 2}}))
+    with caplog.at_level(logging.WARNING):
+        assert split_stage.main(["--params", str(params), "--index", str(index), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["left_out_objects"] > 0
+    assert f"left out: {doc['left_out_objects']} objects" in caplog.text and "0 trains on every object" in caplog.text
