@@ -6,7 +6,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   source: procedural
   seed: 0
   objects_per_category: 60  # 20 before: a model that fits its training pairs now generalises better from more objects (docs/probes.md)
-  assemblies: 780  # random part assemblies (category "assembly"), training diversity: with split.train_objects_per_category 18 (was 300, all 60 training) 2.6 deg better on unseen categories at 3000 steps (docs/probes.md)
+  assemblies: 780  # random part assemblies (category "assembly"): with split.train_objects_per_category 1 nearly all of the training set (300 beside 60 objects a category was 2.6 deg worse on unseen categories: docs/probes.md)
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -49,13 +49,13 @@ split:
   test_category_count: 3
   train_only_categories: [assembly]  # never unseen: the procedural assemblies are training diversity, not a category
   val_fraction: 0.1
-  train_objects_per_category: 18  # training objects kept per seen category (after val; assemblies are not capped); 0 = all. Few per category, many assemblies: the mix that generalises (docs/probes.md)
+  train_objects_per_category: 1  # training objects kept per seen category (after val; assemblies are not capped); 0 = all (set it for a mesh set of your own). One: the assemblies carry the training; 1.0 to 1.8 deg better on unseen categories over a whole run than 18 (docs/probes.md)
 
 pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 10  # 864 training objects x 10 = 540 steps an epoch: the 30-minute budget of make repro
+  train_pairs_per_object: 12  # 711 training objects x 12 = 534 steps an epoch: the 30-minute budget of make repro
   eval_pairs_per_object: 12
   shard_mb: 64.0
   image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
@@ -119,7 +119,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 11  # 5940 steps of 16 pairs: so make repro keeps inside 30 min on a 2-core machine (12 epochs of the mix before took it to 31 min 44 s on a slow pass; 14: 0.3 deg better on val, 4 min longer)
+  epochs: 11  # 5874 steps of 16 pairs: so make repro keeps inside 30 min on a 2-core machine (12 epochs of the mix before took it to 31 min 44 s on a slow pass; 14: 0.3 deg better on val, 4 min longer)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)

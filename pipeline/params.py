@@ -63,7 +63,7 @@ class SplitConfig:
     # At most this many training objects per seen category (not the train-only ones), drawn with the
     # seed after validation; the rest are left out of every split. 0 = all. It sets the training mix
     # apart from `meshes.objects_per_category`, which also sizes the unseen (test) categories.
-    train_objects_per_category: int = field(default=18, metadata={"min": 0})
+    train_objects_per_category: int = field(default=1, metadata={"min": 0})
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=10, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=12, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})

@@ -10,7 +10,7 @@ meshes:
   assemblies: 0  # the paper trains on real categories only (the CPU default adds 780 random assemblies)
 
 split:
-  train_objects_per_category: 0  # every object of a seen category trains (the CPU default keeps 18)
+  train_objects_per_category: 0  # every object of a seen category trains (the CPU default keeps 1)
 
 render:
   backend: blender

@@ -34,7 +34,8 @@ def test_explicit_test_categories_and_val_fraction():
 
 def test_no_object_and_no_test_category_in_train():
     for seed in range(5):
-        doc = make_split(ROWS, SplitConfig(test_category_count=2, seed=seed, val_fraction=0.3))
+        doc = make_split(ROWS, SplitConfig(test_category_count=2, seed=seed, val_fraction=0.3,
+                                           train_objects_per_category=0))  # every object: none left out
         s = doc["splits"]
         train, val, test = (set(s[n]["objects"]) for n in ("train", "val", "test"))
         assert not (train & val or train & test or val & test)
