@@ -6,7 +6,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   source: procedural
   seed: 0
   objects_per_category: 60  # 20 before: a model that fits its training pairs now generalises better from more objects (docs/probes.md)
-  assemblies: 780  # random part assemblies (category "assembly"): with split.train_objects_per_category 1 nearly all of the training set (300 beside 60 objects a category was 2.6 deg worse on unseen categories: docs/probes.md)
+  assemblies: 1500  # random part assemblies (category "assembly"): with split.train_objects_per_category 1 nearly all of the training set; 1500 against 780 1.1 to 1.8 deg better on unseen categories over a whole run, two seeds (docs/probes.md)
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -55,7 +55,7 @@ pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 12  # 711 training objects x 12 = 534 steps an epoch: the 30-minute budget of make repro
+  train_pairs_per_object: 12  # 1359 training objects x 12 = 1020 steps an epoch: the 30-minute budget of make repro
   eval_pairs_per_object: 12
   shard_mb: 64.0
   image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
@@ -119,7 +119,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 11  # 5874 steps of 16 pairs: so make repro keeps inside 30 min on a 2-core machine (12 epochs of the mix before took it to 31 min 44 s on a slow pass; 14: 0.3 deg better on val, 4 min longer)
+  epochs: 6  # 6120 steps of 16 pairs: so make repro keeps near 30 min on a 2-core machine (the 16308 pairs of an epoch are distinct: 11 epochs of 8532 before, about the same steps)
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
@@ -140,7 +140,7 @@ train:
   ema_decay: 0.0  # > 0: an exponential moving average of the weights is scored each epoch and saved as the model
   device: auto
   amp: false  # bfloat16 autocast on CUDA
-  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 5874 steps do not pay back) | always | never
+  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 6120 steps do not pay back) | always | never
   deterministic: true  # deterministic torch algorithms
   log_every_steps: 10
   max_steps: 0  # stop after this many steps; 0 = all epochs

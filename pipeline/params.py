@@ -35,7 +35,7 @@ class MeshesConfig:
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     # Built when `categories` is empty or names "assembly".
-    assemblies: int = field(default=780, metadata={"min": 0, "max": 1_000_000})
+    assemblies: int = field(default=1500, metadata={"min": 0, "max": 1_000_000})
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
