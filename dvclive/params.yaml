@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 11
+  epochs: 6
   batch_size: 16
   optimizer: adamw
   lr: 0.001
