@@ -191,11 +191,12 @@ def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
     return _row(obj.object_id, obj.category, source, source, sha, mesh, normalising_transform(mesh))
 
 
-def _build_procedural_object(task: tuple[str, int, int, Path]) -> dict:
-    """(category, index, seed, out_dir) -> the object's GLB written and its index row."""
-    category, i, seed, out_dir = task
+def _build_procedural_object(task: tuple[str, int, int, Path, float, float]) -> dict:
+    """(category, index, seed, out_dir, assembly mirror p, assembly lathe p) -> the object's GLB written
+    and its index row."""
+    category, i, seed, out_dir, mirror_p, lathe_p = task
     object_id = f"{category}_{i:04d}"
-    mesh = procedural.make_object(category, seed, object_id)
+    mesh = procedural.make_object(category, seed, object_id, mirror_p, lathe_p)
     path = out_dir / category / f"{object_id}.glb"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, mesh.export(file_type="glb"))
@@ -215,7 +216,8 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     families = sorted(wanted & set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.EXTRA_FAMILIES)
     jobs = [(c, i) for c in categories for i in range(config.objects_per_category)]
     jobs += [(family, i) for family in families for i in range(config.assemblies)]
-    tasks = [(category, i, config.seed, out_dir) for category, i in jobs]
+    tasks = [(category, i, config.seed, out_dir, config.assembly_mirror_p, config.assembly_lathe_p)
+             for category, i in jobs]
     workers = min(config.workers or os.cpu_count() or 1, max(1, len(tasks) // 8))  # a process pays its start-up
     progress = dict(total=len(tasks), desc="meshes", unit="obj", disable=None)
     if workers <= 1:

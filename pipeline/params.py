@@ -36,6 +36,10 @@ class MeshesConfig:
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     # Built when `categories` is empty or names "assembly".
     assemblies: int = field(default=1500, metadata={"min": 0, "max": 1_000_000})
+    # Share of the assemblies made mirror-symmetric (reflected in a plane through them), and the
+    # chance that a part is a random surface of revolution; 0 leaves the assemblies as they were.
+    assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).

@@ -268,11 +268,13 @@ def build_desk_fan(rng: Rng) -> list[Part]:
     return parts
 
 
-def random_part(rng: Rng, slot: int) -> Part:
+def random_part(rng: Rng, slot: int, lathe_p: float = 0.0) -> Part:
     """One primitive of random kind, size and orientation, centred at the origin."""
     kind = rng.integers(5)
     a, b, c = rng.uniform(0.08, 0.5, size=3)
-    if kind == 0:
+    if lathe_p > 0 and rng.random() < lathe_p:
+        mesh = lathe(rng, a * 0.6, b + 0.1)
+    elif kind == 0:
         mesh = box([a, b, c * 0.6], [0, 0, 0])
     elif kind == 1:
         mesh = rod([0, 0, -a], [0, 0, a], b * 0.3)
@@ -287,18 +289,44 @@ def random_part(rng: Rng, slot: int) -> Part:
     return Part(mesh, slot)
 
 
-def build_assembly(rng: Rng) -> list[Part]:
+def lathe(rng: Rng, radius: float, height: float) -> trimesh.Trimesh:
+    """A surface of revolution about z: a random smooth profile (radius against height) revolved."""
+    z = np.linspace(-height / 2, height / 2, 9)
+    wave = rng.uniform(-0.5, 0.5, size=3)
+    r = radius * (0.6 + 0.4 * np.abs(1 + sum(w * np.sin((k + 1) * np.pi * (z / height + 0.5))
+                                             for k, w in enumerate(wave))))
+    profile = np.column_stack([np.r_[0.0, r, 0.0], np.r_[z[0], z, z[-1]]])  # closed at both poles
+    return trimesh.creation.revolve(profile, sections=SECTIONS)
+
+
+def mirrored(part: Part, plane_x: float) -> Part:
+    """The part reflected in the plane x = plane_x (faces reversed so that normals point out)."""
+    vertices = part.mesh.vertices.copy()
+    vertices[:, 0] = 2.0 * plane_x - vertices[:, 0]
+    return Part(trimesh.Trimesh(vertices, part.mesh.faces[:, ::-1], process=False), part.colour_slot)
+
+
+def build_assembly(rng: Rng, mirror_p: float = 0.0, lathe_p: float = 0.0) -> list[Part]:
     """An open-ended family: 3 to 7 random primitives, each attached at a surface point of an earlier one.
 
     Not a real category: training diversity of shape and part layout that no fixed family gives.
+    ``lathe_p``: each part is, with this probability, a random surface of revolution instead.
+    ``mirror_p``: with this probability the assembly is made mirror-symmetric (most made objects
+    are): reflected in a plane through it, halves joined. Both at 0 draw nothing extra, so the
+    assemblies stay as they were.
     """
-    parts = [random_part(rng, 0)]
+    parts = [random_part(rng, 0, lathe_p)]
     for i in range(1, int(rng.integers(3, 8))):
         anchor = parts[int(rng.integers(len(parts)))].mesh
         point = anchor.vertices[int(rng.integers(len(anchor.vertices)))]
-        part = random_part(rng, i)
+        part = random_part(rng, i, lathe_p)
         part.mesh.apply_translation(point - part.mesh.vertices[int(rng.integers(len(part.mesh.vertices)))])
         parts.append(part)
+    if mirror_p > 0 and rng.random() < mirror_p:
+        lo = min(p.mesh.bounds[0][0] for p in parts)
+        hi = max(p.mesh.bounds[1][0] for p in parts)
+        plane_x = lo + rng.uniform(0.2, 0.5) * (hi - lo)  # through the assembly: the halves overlap
+        parts += [mirrored(p, plane_x) for p in parts]
     return parts
 
 
@@ -337,10 +365,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def make_object(category: str, seed: int, object_id: str) -> trimesh.Trimesh:
+def make_object(category: str, seed: int, object_id: str, assembly_mirror_p: float = 0.0,
+                assembly_lathe_p: float = 0.0) -> trimesh.Trimesh:
     """Build, normalise (bbox centre at the origin, longest side 1) and colour one object."""
     rng = object_rng(seed, object_id)
-    parts = {**CATEGORIES, **EXTRA_FAMILIES}[category](rng)
+    if category == "assembly":
+        parts = build_assembly(rng, assembly_mirror_p, assembly_lathe_p)
+    else:
+        parts = {**CATEGORIES, **EXTRA_FAMILIES}[category](rng)
     lo = np.min([p.mesh.bounds[0] for p in parts], axis=0)
     hi = np.max([p.mesh.bounds[1] for p in parts], axis=0)
     centre, scale = (lo + hi) / 2, 1.0 / float(np.max(hi - lo))

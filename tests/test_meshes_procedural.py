@@ -151,3 +151,34 @@ def test_procedural_set_is_the_same_built_over_processes(tmp_path):
     assert [r["sha256"] for r in parallel] == [r["sha256"] for r in serial]
     strip = lambda r: {k: v for k, v in r.items() if k != "mesh_path"}  # noqa: E731
     assert [strip(r) for r in parallel] == [strip(r) for r in serial]
+
+
+def test_mirrored_assemblies_are_mirror_symmetric_in_shape():
+    def vertices(mirror_p, i):
+        parts = procedural.build_assembly(procedural.object_rng(0, f"assembly_{i:04d}"), mirror_p=mirror_p)
+        v = np.concatenate([p.mesh.vertices for p in parts])
+        return v - [(v[:, 0].min() + v[:, 0].max()) / 2, 0.0, 0.0]  # the union's mirror plane is its bbox centre
+    for i in range(3):
+        mirror = vertices(1.0, i)
+        gaps, _ = cKDTree(mirror).query(mirror * [-1.0, 1.0, 1.0])  # every vertex has its mirror image
+        assert gaps.max() < 1e-9, f"assembly_{i:04d}: a reflected vertex {gaps.max():.3g} from any vertex"
+        plain = vertices(0.0, i)
+        assert cKDTree(plain).query(plain * [-1.0, 1.0, 1.0])[0].max() > 1e-3  # the plain one is not symmetric
+        assert len(mirror) == 2 * len(plain)
+
+
+def test_lathe_part_is_a_surface_of_revolution_and_options_off_keep_assemblies():
+    mesh = procedural.lathe(np.random.default_rng(0), 0.3, 0.5)
+    turn = trimesh.transformations.rotation_matrix(2 * np.pi / procedural.SECTIONS, [0, 0, 1])[:3, :3]
+    gaps, _ = cKDTree(mesh.vertices).query(mesh.vertices @ turn.T)
+    assert gaps.max() < 1e-9 and mesh.is_watertight
+    radii = np.linalg.norm(mesh.vertices[:, :2], axis=1)
+    assert np.ptp(radii[radii > 1e-9]) > 0.01  # the profile is not a plain cylinder
+    with_lathes = procedural.make_object("assembly", 0, "assembly_0002", assembly_lathe_p=1.0)
+    default = procedural.make_object("assembly", 0, "assembly_0002")
+    assert not np.array_equal(with_lathes.vertices.shape, default.vertices.shape) or \
+        not np.allclose(with_lathes.vertices, default.vertices)
+    # both options at 0 draw nothing extra: the assemblies of the default set stay byte for byte
+    again = procedural.make_object("assembly", 0, "assembly_0002", assembly_mirror_p=0.0, assembly_lathe_p=0.0)
+    assert np.array_equal(again.vertices, default.vertices)
+    assert np.array_equal(again.visual.vertex_colors, default.visual.vertex_colors)
