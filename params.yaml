@@ -7,6 +7,8 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   seed: 0
   objects_per_category: 60  # 20 before: a model that fits its training pairs now generalises better from more objects (docs/probes.md)
   assemblies: 1500  # random part assemblies (category "assembly"): with split.train_objects_per_category 1 nearly all of the training set; 1500 against 780 1.1 to 1.8 deg better on unseen categories over a whole run, two seeds (docs/probes.md)
+  assembly_mirror_p: 0.0  # share of the assemblies made mirror-symmetric (reflected in a plane through them)
+  assembly_lathe_p: 0.0  # chance that an assembly part is a random surface of revolution; both 0: the assemblies as before
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
