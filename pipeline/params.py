@@ -35,7 +35,7 @@ class MeshesConfig:
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     # Built when `categories` is empty or names "assembly".
-    assemblies: int = field(default=1500, metadata={"min": 0, "max": 1_000_000})
+    assemblies: int = field(default=3000, metadata={"min": 0, "max": 1_000_000})
     # Share of the assemblies made mirror-symmetric (reflected in a plane through them), and the
     # chance that a part is a random surface of revolution; 0 leaves the assemblies as they were.
     assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
@@ -77,7 +77,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=12, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=14, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})
