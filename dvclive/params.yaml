@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 6
+  epochs: 3
   batch_size: 16
   optimizer: adamw
   lr: 0.001
