@@ -57,7 +57,7 @@ pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 14  # 2709 training objects x 14 = 2370 steps an epoch, 7110 in 3 epochs: the 30-minute budget of make repro (24 pairs instead of 12 were level: docs/probes.md)
+  train_pairs_per_object: 14  # 2709 training objects x 14 = 2371 steps an epoch, 7113 in 3 epochs: the 30-minute budget of make repro (24 pairs instead of 12 were level: docs/probes.md)
   eval_pairs_per_object: 12
   shard_mb: 64.0
   image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
@@ -121,7 +121,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 3  # 7110 steps of 16 pairs (the 37926 pairs of an epoch are distinct): 7140 steps instead of 6120 were 0.9 deg better on unseen categories (docs/probes.md); make repro stays under 30 min on a 2-core machine
+  epochs: 3  # 7113 steps of 16 pairs (the 37926 pairs of an epoch are distinct): 7140 steps instead of 6120 were 0.9 deg better on unseen categories (docs/probes.md); make repro stays under 30 min on a 2-core machine
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
@@ -142,7 +142,7 @@ train:
   ema_decay: 0.0  # > 0: an exponential moving average of the weights is scored each epoch and saved as the model
   device: auto
   amp: false  # bfloat16 autocast on CUDA
-  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 7110 steps do not pay back) | always | never
+  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 7113 steps do not pay back) | always | never
   deterministic: true  # deterministic torch algorithms
   log_every_steps: 10
   max_steps: 0  # stop after this many steps; 0 = all epochs
