@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 # train.compile=auto compiles runs of at least this many steps. On 2 CPU cores a compiled model
 # step takes about 0.83x an eager one (bench/model.py), the loader's share of a step not at all,
 # and a cold compile about 3 minutes: it pays back after roughly 6000 steps, so the default run
-# (7113) gains nothing it could count on. With one thread a compiled step was no faster.
+# (7110) gains nothing it could count on. With one thread a compiled step was no faster.
 COMPILE_MIN_STEPS = 10_000
 
 
