@@ -33,7 +33,8 @@ class FineGrid(nn.Module):
     def __init__(self, cfg: ModelConfig, stem_width: int):
         super().__init__()
         self.grid, self.cells, self.pe_freqs = cfg.grid_size, cfg.match_grid, cfg.pe_freqs
-        C = cfg.embed_dim
+        C = self.dim = cfg.embed_dim
+        self.stem_width = stem_width
         self.position = cfg.cell_position
         self.mlp = Mlp(stem_width + C + (2 + 4 * cfg.pe_freqs if self.position else 0), C, C)
         self.norm = layer_norm(C)
@@ -43,16 +44,29 @@ class FineGrid(nn.Module):
         if cfg.fine_depth:
             self.rope, self.refine_norm = RoPE2D(C // cfg.correspondence_heads, cfg.rope_base), layer_norm(C)
 
-    def forward(self, stem_map: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        """stem_map (B, Cs, g, g), tokens (B, N, C) on the token grid -> cell features (B, g^2, C)."""
-        B, N, C = tokens.shape
-        coarse = tokens.transpose(1, 2).reshape(B, C, self.grid, self.grid)
-        up = F.interpolate(coarse, size=self.cells, mode="bilinear", align_corners=False)  # (B, C, g, g)
-        parts = [stem_map.flatten(2).transpose(1, 2), up.flatten(2).transpose(1, 2)]  # (B, M, Cs), (B, M, C)
+    def local(self, stem_map: torch.Tensor) -> torch.Tensor:
+        """stem_map (B, Cs, g, g) -> (B, M, H): the MLP's first layer on each cell's own inputs (its stem
+        feature and position code) with its bias; computed once per image, shared by both calls of forward."""
+        w, Cs = self.mlp.fc1.weight, self.stem_width  # (H, Cs + C [+ 2 + 4 F]): [stem | token | position] columns
+        x = F.linear(stem_map.flatten(2).transpose(1, 2), w[:, :Cs], self.mlp.fc1.bias)  # (B, M, H)
         if self.position:
-            parts.append(positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs).expand(B, -1, -1))  # (B, M, 2 + 4 F)
-        x = torch.cat(parts, dim=-1)
-        return self.norm(self.mlp(x))  # (B, M, C)
+            code = positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs)  # (M, 2 + 4 F)
+            x = x + F.linear(code, w[:, Cs + self.dim:])  # (M, H) broadcast over B
+        return x
+
+    def forward(self, local: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """local (B, M, H) from ``local``, tokens (B, N, C) on the token grid -> cell features (B, M, C).
+
+        The MLP of [stem feature, bilinearly upsampled token, position code], with the first layer's
+        token columns applied on the N tokens before upsampling rather than on the M cells after it:
+        bilinear weights sum to one, so the two are equal, and at 16x16 cells this is 16x fewer rows."""
+        B, N, C = tokens.shape
+        Cs = self.stem_width
+        coarse = F.linear(tokens, self.mlp.fc1.weight[:, Cs:Cs + C])  # (B, N, H)
+        coarse = coarse.transpose(1, 2).reshape(B, -1, self.grid, self.grid)  # (B, H, grid, grid)
+        up = F.interpolate(coarse, size=self.cells, mode="bilinear", align_corners=False)  # (B, H, g, g)
+        hidden = local + up.flatten(2).transpose(1, 2)  # (B, M, H) = fc1([stem, up(tokens), code])
+        return self.norm(self.mlp.fc2(self.mlp.act(hidden)))  # (B, M, C)
 
     def refine(self, query_cells: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
         """(D, M, C) query cells attend to themselves and to the reference cells (D, M, C) -> (D, M, C)."""

@@ -93,9 +93,10 @@ class SACPose(nn.Module):
         image_feats, image_uv = kp.features, kp.uv  # (2B, K, C), (2B, K, 2) per image
         if self.fine is not None:  # match, lift and solve on the finer cells (model.match_grid)
             stem_map = stem_map * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
-            image_feats = self.fine(stem_map, kp.features)  # (2B, M, C)
+            local = self.fine.local(stem_map)  # (2B, M, H) each cell's own share, for both calls
+            image_feats = self.fine(local, kp.features)  # (2B, M, C)
             image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
-            f_hat, uv_q = self.fine(stem_map[:len(f_hat)], f_hat), image_uv  # (2B or B, M, C): cells with what they found
+            f_hat, uv_q = self.fine(local[:len(f_hat)], f_hat), image_uv  # (2B or B, M, C): cells with what they found
             f_hat = self.fine.refine(f_hat, swap_pair(image_feats)[:len(f_hat)])  # model.fine_depth
         ref_feats = swap_pair(f_hat)[:D] if self.cfg.match_context else None  # (D, M, C)
         out.update(self.pose_head(f_hat[:D], uv_q[:D], image_feats, image_uv, ref_feats))  # dR (D, 3, 3), points, conf

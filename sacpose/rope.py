@@ -17,25 +17,22 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-Rope = tuple[torch.Tensor, torch.Tensor]  # (cos, sin), each (..., 1, N, head_dim)
-
-
-def _rotate_half(x: torch.Tensor) -> torch.Tensor:
-    """[x1, x2] -> [-x2, x1] on the last dimension."""
-    x1, x2 = x.chunk(2, dim=-1)
-    return torch.cat((-x2, x1), dim=-1)
+Rope = tuple[torch.Tensor, torch.Tensor]  # (cos, sin with the rotate-half sign: apply_rope), each (..., 1, N, head_dim)
 
 
 def apply_rope(x: torch.Tensor, rope: Rope) -> torch.Tensor:
-    """Rotate x (B, nh, N, hs) by the angles of its positions; rope from RoPE2D.forward."""
-    cos, sin = rope
-    y_half, x_half = x.chunk(2, dim=-1)  # (B, nh, N, hs/2) each
-    rotated = torch.cat((_rotate_half(y_half), _rotate_half(x_half)), dim=-1)
-    return x * cos + rotated * sin
+    """Rotate x (B, nh, N, hs) by the angles of its positions; rope from RoPE2D.forward.
+
+    Per axis half [a, b] the rotate-half form is [a, b] cos + [-b, a] sin. The two quarters are
+    swapped in one flip and the sign lives in RoPE2D's sin, so a call is four tensor ops, not ten
+    (chunk, negate and concatenate twice): these attentions run on 16 tokens, where op count is the cost."""
+    cos, signed_sin = rope
+    swapped = x.unflatten(-1, (2, 2, x.shape[-1] // 4)).flip(-2).flatten(-3)  # [a_y, b_y, a_x, b_x] -> [b_y, a_y, b_x, a_x]
+    return x * cos + swapped * signed_sin
 
 
 class RoPE2D(nn.Module):
-    """Positions (..., N, 2) as (y, x), continuous allowed -> (cos, sin), each (..., 1, N, head_dim)."""
+    """Positions (..., N, 2) as (y, x), continuous allowed -> (cos, signed sin), each (..., 1, N, head_dim)."""
 
     def __init__(self, head_dim: int, base: float = 100.0):
         super().__init__()
@@ -44,12 +41,15 @@ class RoPE2D(nn.Module):
         half = head_dim // 2  # channels per axis
         inv_freq = 1.0 / (base ** (torch.arange(0, half, 2, dtype=torch.float32) / half))  # (half/2,)
         self.register_buffer("inv_freq", inv_freq, persistent=False)
+        quarter = torch.ones(half // 2)
+        self.register_buffer("quarter_sign", torch.cat([-quarter, quarter, -quarter, quarter]), persistent=False)
 
     def forward(self, pos: torch.Tensor) -> Rope:
         angles = pos[..., None].float() * self.inv_freq  # (..., N, 2, half/2)
         angles = torch.cat((angles, angles), dim=-1)  # (..., N, 2, half): rotate-half layout per axis
         angles = angles.flatten(-2)  # (..., N, head_dim): y channels then x channels
-        return angles.cos().unsqueeze(-3), angles.sin().unsqueeze(-3)
+        sign = self.quarter_sign.to(angles.dtype)  # (head_dim,) -1 on each half's first quarter
+        return angles.cos().unsqueeze(-3), (angles.sin() * sign).unsqueeze(-3)
 
 
 # ----------------------------------------------------------------------------- position helpers

@@ -6,9 +6,11 @@ from dataclasses import replace
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sacpose import PRESETS, LossConfig, ModelConfig, SACPose, model_preset, random_rotations
 from sacpose.backbone import ViTBackbone
+from sacpose.correspondence import positional_encoding
 from sacpose.heads import lift_to_query_frame
 from sacpose.keypoints import LearnedKeypoints
 from sacpose.losses import geometry_loss, points_loss
@@ -358,12 +360,31 @@ def test_cell_features_carry_their_position_only_with_the_cell_code(cell_positio
     model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
     stem = torch.randn(1, model.backbone.stem_width(8), 1, 1).expand(1, -1, 8, 8)  # one appearance everywhere
     tokens = torch.randn(1, 1, cfg.embed_dim).expand(1, cfg.grid_size ** 2, -1)  # one context everywhere
-    cells = model.fine(stem, tokens)  # (1, 64, C)
+    cells = model.fine(model.fine.local(stem), tokens)  # (1, 64, C)
     spread = float((cells - cells.mean(1, keepdim=True)).abs().max())
     assert spread > 1e-2 if cell_position else spread < 1e-5
     losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
     losses["loss"].backward()
     assert params_without_grad(model) == [] and torch.isfinite(losses["loss"])
+
+
+@pytest.mark.parametrize("cells,cell_position", [(8, True), (16, True), (8, False)])
+def test_cell_mlp_on_tokens_before_upsampling_equals_it_on_the_upsampled_cells(cells, cell_position):
+    """FineGrid applies its first layer's token columns on the 4x4 tokens and upsamples after:
+    the same cell features as the MLP of [stem, upsampled tokens, position code] per cell."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=cells,
+                  cell_position=cell_position)
+    fine = SACPose(cfg, LossConfig(geometry_weight=1.0)).fine
+    stem = torch.randn(3, fine.stem_width, cells, cells)
+    tokens = torch.randn(3, cfg.grid_size ** 2, cfg.embed_dim)
+    coarse = tokens.transpose(1, 2).reshape(3, cfg.embed_dim, cfg.grid_size, cfg.grid_size)
+    up = F.interpolate(coarse, size=cells, mode="bilinear", align_corners=False).flatten(2).transpose(1, 2)
+    parts = [stem.flatten(2).transpose(1, 2), up]
+    if cell_position:
+        parts.append(positional_encoding(2.0 * fine.uv - 1.0, cfg.pe_freqs).expand(3, -1, -1))
+    want = fine.norm(fine.mlp(torch.cat(parts, dim=-1)))  # (3, cells^2, C)
+    assert torch.allclose(fine(fine.local(stem), tokens), want, atol=1e-5)
 
 
 def test_fine_blocks_let_a_query_cell_see_the_reference_cells_and_train_every_parameter():

@@ -36,6 +36,23 @@ def test_rope_preserves_norm_and_zero_position_is_identity():
     assert torch.allclose(apply_rope(x, rope(torch.zeros(2, 4, 2))), x)
 
 
+def test_rotation_of_each_axis_pair_is_croco_rotate_half():
+    """Channel k of each axis half turns with channel k + hs/4 by the angle pos * inv_freq[k]
+    (CroCo's rotate-half layout, which its checkpoints were trained with)."""
+    head_dim, base = 16, 100.0
+    rope = RoPE2D(head_dim, base)
+    x = torch.randn(2, 3, 5, head_dim, dtype=torch.float64)
+    pos = torch.rand(5, 2, dtype=torch.float64) * 8  # (y, x)
+    got = apply_rope(x, tuple(t.double() for t in rope(pos)))
+    q = head_dim // 4
+    inv_freq = 1.0 / base ** (torch.arange(0, 2 * q, 2, dtype=torch.float64) / (2 * q))  # (q,)
+    for axis in (0, 1):  # y half, then x half
+        a, b = x[..., 2 * q * axis:2 * q * axis + q], x[..., 2 * q * axis + q:2 * q * (axis + 1)]
+        angle = pos[:, axis, None] * inv_freq  # (5, q)
+        want = torch.cat([a * angle.cos() - b * angle.sin(), b * angle.cos() + a * angle.sin()], dim=-1)
+        assert torch.allclose(got[..., 2 * q * axis:2 * q * (axis + 1)], want, atol=1e-6)
+
+
 def test_batched_positions_broadcast_over_heads():
     rope = RoPE2D(8)
     cos, sin = rope(torch.rand(3, 5, 2))
