@@ -83,7 +83,7 @@ model:
   keypoint_tau: 0.1  # temperature of the cosine-similarity heatmap softmax
   splat_sigma: 0.15  # Gaussian splat sigma in [0, 1] image units
   decoder_dim: 64  # channels of the first upsampling stage (halved per stage, min 16)
-  correspondence_depth: 2  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)
+  correspondence_depth: 3  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP); 3 against 2: 0.7 deg better on unseen categories and 0.6 on the seen ones at the default's steps, for 1.13x a step (docs/probes.md)
   correspondence_heads: 4  # correspondence attention heads
   self_attention: true  # self-attention among query keypoints (ablation 'w/o Self')
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')

@@ -59,7 +59,7 @@ class ModelConfig:
     splat_sigma: float = _f(0.15, 1e-3, 1.0, "Gaussian splat sigma in [0, 1] image units")
     decoder_dim: int = _f(64, 8, 1024, "channels of the first upsampling stage (halved per stage, min 16)")
     # --- structure-aware correspondence estimation ----------------------------------------
-    correspondence_depth: int = _f(2, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
+    correspondence_depth: int = _f(3, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
     correspondence_heads: int = _f(4, 1, 32, "correspondence attention heads")
     self_attention: bool = _f(True, help="self-attention among query keypoints (ablation 'w/o Self')")
     cross_attention: bool = _f(True, help="cross-attention to reference keypoints (ablation 'w/o Cross')")
