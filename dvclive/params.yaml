@@ -45,7 +45,7 @@ model:
   keypoint_tau: 0.1
   splat_sigma: 0.15
   decoder_dim: 64
-  correspondence_depth: 2
+  correspondence_depth: 3
   correspondence_heads: 4
   self_attention: true
   cross_attention: true
