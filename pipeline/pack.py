@@ -29,7 +29,7 @@ from pipeline.pairs import eval_perturbations, relative_rotation, select_pairs
 from pipeline.params import PackConfig
 from pipeline.shards import (BACKGROUNDS_SCHEMA, PAIRS_SCHEMA, PNG_COMPRESSION, SCHEMAS, SHARD_SCHEMA_VERSION,
                              VIEWS_SCHEMA, decode_view, encode_depth, encode_view, schema_fingerprint, sha256_file, write_manifest,
-                             write_table)
+                             table_from_columns, write_table)
 from pipeline.splits import SPLIT_NAMES, LeakageError, SplitError, read_split
 
 log = logging.getLogger("pipeline.pack")
@@ -198,7 +198,7 @@ def pack_split(name: str, objects: Mapping[str, str], source: ViewSource, config
             return
         stem = f"shard-{len(shards):05d}"
         shards.append({
-            "views": write_table(split_dir / f"{stem}.views.arrow", pa.table(buffer.views, schema=VIEWS_SCHEMA),
+            "views": write_table(split_dir / f"{stem}.views.arrow", table_from_columns(buffer.views, VIEWS_SCHEMA),
                                  VIEWS_SCHEMA),
             "pairs": write_table(split_dir / f"{stem}.pairs.arrow", pa.table(buffer.pairs, schema=PAIRS_SCHEMA),
                                  PAIRS_SCHEMA),

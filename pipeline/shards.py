@@ -142,7 +142,9 @@ def encode_view(rgb_png: bytes, mask_png: bytes, codec: str = "lz4") -> tuple[by
     if mask.shape != bgr.shape[:2]:
         raise ValueError(f"mask {mask.shape} and image {bgr.shape[:2]} differ in size")
     alpha = mask.astype(np.uint8) * 255
-    x, y, w, h = cv2.boundingRect(((bgr.max(axis=2) > 0) | mask).astype(np.uint8))
+    # non-black as the OR of the three planes: 0.15 ms a 256 px view against 2.6 for bgr.max(axis=2) > 0
+    covered = bgr[..., 0] | bgr[..., 1] | bgr[..., 2] | mask.view(np.uint8)  # (H, W) uint8, 0 = nothing
+    x, y, w, h = cv2.boundingRect(covered)
     if w == 0 or h == 0:
         x, y, w, h = 0, 0, 1, 1
     rgba = np.dstack([cv2.cvtColor(bgr[y:y + h, x:x + w], cv2.COLOR_BGR2RGB), alpha[y:y + h, x:x + w]])
@@ -191,6 +193,23 @@ def decode_view(data) -> np.ndarray:
 
 
 # --- writing -------------------------------------------------------------------------------
+
+def table_from_columns(columns: Mapping[str, list], schema: pa.Schema) -> pa.Table:
+    """``pa.table(columns, schema=schema)``, with each binary column laid out from one join of its
+    values: 27 us a 17 KB view crop against 313 for Arrow's builder (the same array)."""
+    arrays = []
+    for f in schema:
+        values = columns[f.name]
+        total = sum(len(v) for v in values) if f.type == pa.binary() else None
+        if total is not None and total < 2**31 and all(isinstance(v, bytes) for v in values):
+            offsets = np.zeros(len(values) + 1, dtype=np.int32)
+            np.cumsum([len(v) for v in values], out=offsets[1:])
+            arrays.append(pa.Array.from_buffers(pa.binary(), len(values),
+                                                [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(values))]))
+        else:
+            arrays.append(pa.array(values, type=f.type))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
 
 def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> dict[str, Any]:
     """Write ``table`` as one uncompressed Arrow IPC record batch; returns its manifest entry.

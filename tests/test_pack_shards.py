@@ -140,6 +140,29 @@ def test_stored_crops_are_lossless(packed):
             assert np.array_equal(sample[f"{side}_mask"].numpy(), image_mask.numpy())
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_stored_box_is_the_tightest_one_over_every_nonblack_or_mask_pixel(seed):
+    """A few scattered pixels, each non-zero in one channel only, or in the mask only: the stored crop,
+    pasted back at (x0, y0) on black, is the image; its box is the bounding box of those pixels."""
+    from pipeline.shards import encode_view
+    rng = np.random.default_rng(seed)
+    rgb, mask = np.zeros((40, 56, 3), np.uint8), np.zeros((40, 56), np.uint8)
+    points = [(int(rng.integers(40)), int(rng.integers(56))) for _ in range(4)]
+    for k, (y, x) in enumerate(points):
+        if k == 3:
+            mask[y, x] = 255
+        else:
+            rgb[y, x, int(rng.integers(3))] = int(rng.integers(1, 256))
+    png = lambda a: cv2.imencode(".png", a)[1].tobytes()  # noqa: E731
+    stored, x0, y0, area, _ = encode_view(png(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)), png(mask), "lz4")
+    crop = decode_view(stored)
+    ys, xs = [p[0] for p in points], [p[1] for p in points]
+    assert (x0, y0, crop.shape[1], crop.shape[0]) == (min(xs), min(ys), max(xs) - min(xs) + 1, max(ys) - min(ys) + 1)
+    pasted = np.zeros((40, 56, 4), np.uint8)
+    pasted[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
+    assert np.array_equal(pasted[..., :3], rgb) and np.array_equal(pasted[..., 3], mask) and area == 1
+
+
 def _view_number(dataset, view):
     table = open_table(dataset.split_dir, dataset.shards[dataset.view_shard[view]], "views")
     return table.column("view")[int(dataset.view_row[view])].as_py()
@@ -207,3 +230,17 @@ def test_png_codec_packs_the_same_pixels(packed, tmp_path):
     assert lz4.view_bytes(0)[:4].tobytes() == b"RGBA" and other.view_bytes(0)[:4].tobytes() == b"\x89PNG"
     for index in range(4):
         assert torch.equal(lz4[index]["ref"], other[index]["ref"]) and torch.equal(lz4[index]["dR"], other[index]["dR"])
+
+
+def test_shard_tables_built_from_joined_buffers_equal_arrows_own():
+    from pipeline.shards import VIEWS_SCHEMA, table_from_columns
+    rng = np.random.default_rng(0)
+    n = 7
+    columns = {"object_id": [f"o{i}" for i in range(n)], "category": ["c"] * n, "view": list(range(n)),
+               "image_size": [256] * n, "x0": list(range(n)), "y0": [3] * n,
+               "rgba": [rng.bytes(int(rng.integers(0, 5000))) for _ in range(n - 1)] + [b""],
+               "R": [rng.normal(size=9).tolist() for _ in range(n)], "K": [[1.0] * 9] * n, "cam_pos": [[0.0] * 3] * n,
+               "mask_area": [5] * n, "outline": [[0, 1, 2, 3]] * n, "depth": [b""] * (n - 1) + [b"\x00\x01"]}
+    ours = table_from_columns(columns, VIEWS_SCHEMA)
+    assert ours.schema == VIEWS_SCHEMA and ours.equals(pa.table(columns, schema=VIEWS_SCHEMA))
+    assert ours.column("rgba").to_pylist() == columns["rgba"]
