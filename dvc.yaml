@@ -1,4 +1,4 @@
-# The pipeline: meshes -> render -> split -> pack -> train -> evaluate -> report.
+# The pipeline: meshes -> split -> render -> pack -> train -> evaluate -> report.
 # Each stage lists the code it runs, the params keys it reads and the outputs it writes,
 # so `dvc repro` reruns exactly the stages a change affects. Every path is declared once, in
 # `paths` below; each stage's command passes its paths to the stage (no stage script names one).
@@ -57,9 +57,11 @@ stages:
   render:
     # Renders into data/views.work (not a DVC output: kept between runs, so an interrupted render
     # resumes and added objects render alone) and publishes data/views from it as hard links.
-    cmd: python -m pipeline.render --index ${paths.meshes}/index.parquet --out ${paths.views} --work ${paths.views_work}
+    # Renders only the split's objects (--split): a new split renders just the objects it adds.
+    cmd: python -m pipeline.render --index ${paths.meshes}/index.parquet --split ${paths.split} --out ${paths.views} --work ${paths.views_work}
     deps:
       - ${paths.meshes}
+      - ${paths.split}
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
@@ -69,6 +71,7 @@ stages:
       - sacpose/__init__.py
       - sacpose/config.py
       - pipeline/render.py
+      - pipeline/splits.py
       - pipeline/mesh_index.py
       - pipeline/meshsets.py
       - pipeline/procedural.py

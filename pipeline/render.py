@@ -1,7 +1,8 @@
 """Stage ``render``: every usable object of the mesh index -> view shards with masks and rotations.
 
     python -m pipeline.render [--params params.yaml] [--part I/N] --index data/meshes/index.parquet
-                              --out data/views [--work DIR] [--workers W] [--contact-sheet PNG]
+                              [--split data/split.json] --out data/views [--work DIR] [--workers W]
+                              [--contact-sheet PNG]
 
 Writes ``views-<object_id>.arrow`` per object, ``rejects/``, ``rejects.json`` and
 ``manifest.json`` under ``--out`` (layout: :mod:`pipeline.views`; the run: :mod:`pipeline.render_run`). With ``render.backend:
@@ -14,7 +15,9 @@ machine's processes (``pool``) or one Ray task per object on a Ray cluster (``ra
 :mod:`pipeline.executors`); the outputs are the same bytes either way. With ``--work DIR``
 the shards are rendered and kept in DIR, and ``--out`` is rebuilt at the end as hard links
 of the current set: DVC then needs no ``persist`` on ``--out`` to let an interrupted render
-resume (dvc.yaml does this).
+resume (dvc.yaml does this). With ``--split`` only the objects the split document uses are rendered
+and listed (dvc.yaml does this too: with one training object a seen category, 477 of the embedded
+set's 3720 objects are in no split); the work folder keeps the others' finished shards.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from pipeline.cli import add_path, stage_parser, start_stage
 from pipeline.mesh_index import read_index
 from pipeline.render_run import RenderError, publish_views, render_index, summary_line
 from pipeline.render_units import parse_part
+from pipeline.splits import SPLIT_NAMES, SplitError, read_split
 from pipeline.views import contact_sheet_from_views
 from pipeline.views_release import ViewsReleaseError, check_index_backend
 
@@ -33,11 +37,26 @@ log = logging.getLogger("pipeline.render")
 SECTIONS = ("render",)  # the params sections this stage reads (dvc.yaml: its params)
 
 
+def split_objects(split_path: Path, rows: list[dict]) -> set[str]:
+    """The object ids of every split of ``split_path``; each must be a usable object of the index ``rows``."""
+    document = read_split(split_path)
+    wanted = {object_id for name in SPLIT_NAMES for object_id in document["splits"][name]["objects"]}
+    usable = {row["object_id"] for row in rows if row.get("status", "ok") == "ok"}
+    unknown = sorted(wanted - usable)
+    if unknown:
+        raise SplitError(f"{split_path}: {len(unknown)} object(s) not usable in the mesh index, e.g. "
+                         f"{', '.join(unknown[:3])} (the split is older than the index: rerun the split stage)")
+    log.info("render: %d of the index's %d usable objects are in %s", len(wanted), len(usable), split_path)
+    return wanted
+
+
 def main(argv=None) -> int:
     parser = stage_parser(__doc__.splitlines()[0])
     parser.add_argument("--part", default="0/1", help="render every N-th object starting at I (default 0/1: all)")
     add_path(parser, "--index", "mesh index")
     add_path(parser, "--out", "output folder")
+    parser.add_argument("--split", type=Path, default=None,
+                        help="render only the objects of this split document (default: every object of the index)")
     parser.add_argument("--work", type=Path, default=None,
                         help="render into this folder (kept between runs) and publish --out from it")
     parser.add_argument("--workers", type=int, default=None, help="override render.workers (0 = cores)")
@@ -59,7 +78,12 @@ def main(argv=None) -> int:
         log.error("%s", err)
         return 2
     try:
-        summary, manifest = render_index(rows, config, args.work or args.out, part, workers)
+        only = None if args.split is None else split_objects(args.split, rows)
+    except SplitError as err:
+        log.error("%s", err)
+        return 2
+    try:
+        summary, manifest = render_index(rows, config, args.work or args.out, part, workers, only=only)
     except RenderError as err:
         log.error("%s", err)
         return 3

@@ -8,7 +8,7 @@ import shutil
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Collection, Iterable, Sequence
 
 from pipeline.files import sha256_file, write_atomic
 from pipeline.render_units import ObjectResult, ObjectTask, done_units, make_tasks, params_digest, select_part
@@ -100,12 +100,18 @@ def write_manifest(out_dir: Path, tasks: Sequence[ObjectTask], config: RenderCon
 
 def render_index(rows: Iterable[dict[str, Any]], config: RenderConfig, out_dir: Path,
                  part: tuple[int, int] = (0, 1), workers: int | None = None,
-                 progress: bool = True) -> tuple[RunSummary, dict[str, Any]]:
-    """Render the objects of ``part`` that are not done yet, then rewrite the manifest."""
+                 progress: bool = True, only: Collection[str] | None = None) -> tuple[RunSummary, dict[str, Any]]:
+    """Render the objects of ``part`` that are not done yet, then rewrite the manifest.
+
+    ``only``: the object ids to render and list (the split's); None = every object of the index.
+    Finished shards of the index's other objects stay in ``out_dir`` (a later split may want them).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / REJECTS_DIR).mkdir(exist_ok=True)
-    tasks = make_tasks(rows, config)
-    shards, rejects = done_units(out_dir, tasks)
+    every_task = make_tasks(rows, config)
+    shards, rejects = done_units(out_dir, every_task)
+    wanted = None if only is None else set(only)
+    tasks = every_task if wanted is None else [t for t in every_task if t.object_id in wanted]
     mine = select_part(tasks, part)
     todo = [t for t in mine if t.object_id not in shards and t.object_id not in rejects]
     if workers is None:
@@ -114,12 +120,12 @@ def render_index(rows: Iterable[dict[str, Any]], config: RenderConfig, out_dir: 
 
     if config.executor == "ray":
         log.info("render: %d objects in the index, %d in part %d/%d, %d already done, %d to render as Ray tasks "
-                 "(%s)", len(tasks), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), config.backend)
+                 "(%s)", len(every_task), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), config.backend)
         summary = run_ray(todo, config, out_dir, local_cpus=workers, progress=progress)
     else:
         workers = max(1, min(workers, len(todo))) if todo else 0
         log.info("render: %d objects in the index, %d in part %d/%d, %d already done, %d to render with %d %s "
-                 "worker(s)", len(tasks), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), workers,
+                 "worker(s)", len(every_task), len(mine), part[0], part[1], len(mine) - len(todo), len(todo), workers,
                  config.backend)
         summary = run_pool(todo, config, out_dir, workers, progress=progress)
     summary.skipped = len(mine) - len(todo)

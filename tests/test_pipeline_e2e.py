@@ -24,7 +24,7 @@ from tests.tiny import TINY_SIZES
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ["meshes", "render", "split", "pack", "train", "evaluate", "report"]
+STAGES = ["meshes", "split", "render", "pack", "train", "evaluate", "report"]
 TINY = {
     "meshes": {"objects_per_category": 2, "categories": ["car", "chair", "lamp", "mug"]},
     "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
@@ -293,7 +293,9 @@ def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
     _set(workdir, "train", "lr", 0.01)
     assert ran_stages(dvc(workdir, "repro")) == ["train", "evaluate", "report"]
     _set(workdir, "split", "seed", 7)
-    assert ran_stages(dvc(workdir, "repro")) == ["split", "pack", "train", "evaluate", "report"]
+    # render reads the split (it renders only the split's objects): here every object is in one,
+    # all rendered already, so it renders nothing and its output stays the same
+    assert ran_stages(dvc(workdir, "repro")) == ["split", "render", "pack", "train", "evaluate", "report"]
     _set(workdir, "evaluate", "angle_bin_deg", 30.0)
     assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
     with (workdir / "render" / "camera.py").open("a") as handle:

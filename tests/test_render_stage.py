@@ -304,3 +304,55 @@ def test_publish_views_links_exactly_the_current_set(tiny, tmp_path):
     shard = out / tiny["manifest"]["shards"][0]["path"]
     assert shard.stat().st_ino == (work / shard.name).stat().st_ino  # a link, not a copy
     assert sorted(p.name for p in tmp_path.iterdir()) == ["views", "work"]  # no staging folder left
+
+
+def _split_of(index: Path, path: Path) -> set[str]:
+    """A split of the tiny index: cat_a unseen, one training object of cat_b, the rest in no split."""
+    from pipeline.params import SplitConfig
+    from pipeline.splits import make_split, write_split
+    document = make_split(index_rows(index), SplitConfig(test_categories=["cat_a"], val_fraction=0.0,
+                                                         train_objects_per_category=1))
+    write_split(document, path)
+    return {o for s in document["splits"].values() for o in s["objects"]}
+
+
+def test_with_a_split_only_its_objects_are_rendered_and_the_others_kept(tiny, tmp_path):
+    wanted = _split_of(tiny["index"], tmp_path / "split.json")
+    rendered = {s["object_id"] for s in tiny["manifest"]["shards"]}
+    assert rendered & wanted and rendered - wanted  # some usable objects are in no split
+    drop_wanted, drop_unwanted = sorted(rendered & wanted)[0], sorted(rendered - wanted)[0]
+    work, out = tmp_path / "work", tmp_path / "views"
+    shutil.copytree(tiny["reference"], work)  # every object of the index rendered once, but for two:
+    for object_id in (drop_wanted, drop_unwanted):
+        (work / f"views-{object_id}.arrow").unlink()
+    result = subprocess.run(stage_command(tiny["params"], tiny["index"], out, "--work", str(work),
+                                          "--split", str(tmp_path / "split.json")),
+                            env=stage_env(), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "render: 1 objects" in result.stdout  # the split's missing one, not the other
+    manifest = json.loads((out / "manifest.json").read_text())
+    listed = {s["object_id"] for s in manifest["shards"]} | {r["object_id"] for r in
+                                                              json.loads((out / "rejects.json").read_text())}
+    assert listed == wanted and manifest["objects"] == len(wanted) and manifest["complete"]
+    assert {p.name for p in out.glob("views-*.arrow")} == {f"views-{o}.arrow" for o in rendered & wanted}
+    # the work folder keeps the finished shards of the objects the split does not use, and renders
+    # the split's missing object to the same bytes as before
+    assert {p.name for p in work.glob("views-*.arrow")} == {f"views-{o}.arrow" for o in rendered - {drop_unwanted}}
+    for object_id in rendered - {drop_unwanted}:
+        name = f"views-{object_id}.arrow"
+        assert sha256_file(work / name) == sha256_file(tiny["reference"] / name)
+
+
+def test_a_split_naming_objects_outside_the_index_is_a_clear_error(tiny, tmp_path):
+    from pipeline.splits import split_digest
+    _split_of(tiny["index"], tmp_path / "split.json")
+    document = json.loads((tmp_path / "split.json").read_text())
+    document["splits"]["test"]["objects"]["not_in_the_index"] = "cat_a"
+    document["digest"] = split_digest(document["splits"])
+    (tmp_path / "split.json").write_text(json.dumps(document))
+    result = subprocess.run(stage_command(tiny["params"], tiny["index"], tmp_path / "views",
+                                          "--split", str(tmp_path / "split.json")),
+                            env=stage_env(), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2
+    assert "split.json" in result.stderr and "not_in_the_index" in result.stderr and "rerun the split" in result.stderr
+    assert not (tmp_path / "views").exists()
