@@ -152,6 +152,7 @@ evaluate:
   thresholds_deg: [15.0, 30.0]
   angle_bin_deg: 15.0
   baselines: [identity, canonical, sift]  # canonical: identity between the canonically turned images
+  val_baselines: [identity, canonical]  # the validation pairs' baselines: SIFT there was 68 of evaluate's 155 s (the test's SIFT row stays)
   workers: 0  # processes of the SIFT baseline (the same answers for any number); 0 = one per core
   compare_models: []  # further model files (e.g. a `global` ablation) scored on the same pairs
   linemod:  # LINEMOD in BOP format (README: Real images); off while root is null

@@ -165,20 +165,22 @@ def score(dR_gt: np.ndarray, dR_pred: np.ndarray) -> np.ndarray:
     return angular_error_deg(torch.from_numpy(dR_gt), torch.from_numpy(np.asarray(dR_pred, dtype=np.float64))).numpy()
 
 
-def predict_methods(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device
-                    ) -> tuple[PairDataset, np.ndarray, dict[str, MethodResult]]:
-    """The split's pairs, their true dR and every model's and baseline's prediction (also for real photos)."""
+def predict_methods(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device,
+                    baselines: Sequence[str] | None = None) -> tuple[PairDataset, np.ndarray, dict[str, MethodResult]]:
+    """The split's pairs, their true dR and every model's and baseline's prediction (also for real photos).
+    ``baselines``: the baselines to run; None = ``evaluate.baselines``."""
+    baselines = params.evaluate.baselines if baselines is None else baselines
     # Only the pairs, poses and stored views are read here; each model's loader has its own input size.
     dataset = PairDataset(split_dir, SIFT_SIZE, augment=False, seed=params.pack.seed)
     dR_gt = ground_truth(dataset)
     methods: dict[str, MethodResult] = {}
     for method, model in models.items():
         methods[method] = run_model(model, split_dir, params, device)
-    if "identity" in params.evaluate.baselines:
+    if "identity" in baselines:
         methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
-    if "canonical" in params.evaluate.baselines:
+    if "canonical" in baselines:
         methods["canonical"] = run_canonical(dataset)
-    if "sift" in params.evaluate.baselines:
+    if "sift" in baselines:
         methods["sift"] = run_sift(dataset, params.evaluate.seed, params.evaluate.workers)
     return dataset, dR_gt, methods
 
@@ -188,8 +190,9 @@ def headline(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if k in ("pairs", "mae_deg", "median_deg") or k.startswith("acc")}
 
 
-def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device):
-    dataset, dR_gt, methods = predict_methods(split_dir, models, params, device)
+def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device,
+                   baselines: Sequence[str] | None = None):
+    dataset, dR_gt, methods = predict_methods(split_dir, models, params, device, baselines)
     name = dataset.split
     gt_angle = score(np.broadcast_to(np.eye(3), dR_gt.shape).copy(), dR_gt)
     thresholds = params.evaluate.thresholds_deg
@@ -262,8 +265,9 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
         if not (paths.shards / split / "manifest.json").is_file():
             log.warning("no %s split packed; skipped", split)
             continue
+        baselines = params.evaluate.baselines if split == "test" else params.evaluate.val_baselines
         report[split], breakdown[split], curves, split_rows = evaluate_split(paths.shards / split, models, params,
-                                                                             device)
+                                                                             device, baselines)
         rows += split_rows
         write_plots(split, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():

@@ -140,6 +140,8 @@ class EvaluateConfig:
     thresholds_deg: tuple[float, ...] = field(default=(15.0, 30.0), metadata={"min": 0.0, "max": 180.0})
     angle_bin_deg: float = field(default=15.0, metadata={"min": 1.0, "max": 180.0})
     baselines: tuple[Literal["identity", "canonical", "sift"], ...] = ("identity", "canonical", "sift")
+    # The validation pairs' baselines: SIFT there took 68 of evaluate's 155 s and the test's says it all.
+    val_baselines: tuple[Literal["identity", "canonical", "sift"], ...] = ("identity", "canonical")
     workers: int = field(default=0, metadata={"min": 0, "max": 256,
                                               "help": "processes of the SIFT baseline; 0 = one per core"})
     # Further trained models scored on the same pairs (e.g. the `global` regression ablation),

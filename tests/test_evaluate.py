@@ -110,14 +110,16 @@ def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_i
     from tests.tiny import tiny_params_sections
     torch.manual_seed(0)
     save_model(tmp_path / "model.pt", SACPose(TINY, TINY_LOSS).eval(), tiny_params_sections())
-    params = parse_params({"evaluate": {"baselines": ["identity"]}})
+    # each split its own baselines (evaluate.val_baselines: the default leaves SIFT to the test pairs)
+    params = parse_params({"evaluate": {"baselines": ["identity", "canonical"], "val_baselines": ["identity"]}})
     paths = evaluate.EvaluatePaths(packed["shards"], tmp_path / "model.pt", tmp_path / "eval.json",
                                    tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots")
     evaluate.run(params, paths)
     report, breakdown = json.loads(paths.metrics.read_text()), json.loads(paths.breakdown.read_text())
     assert set(report) == set(breakdown) == {"test", "val"}
+    assert list(report["test"]) == ["sacpose", "identity", "canonical"] and list(report["val"]) == ["sacpose", "identity"]
     for split in report:
-        assert list(report[split]) == list(breakdown[split]) == ["sacpose", "identity"]
+        assert list(report[split]) == list(breakdown[split])
         for method, summary in report[split].items():
             assert list(summary) == ["pairs", "mae_deg", "median_deg", "acc15", "acc30"]
             assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs"}
