@@ -191,6 +191,16 @@ def test_missing_egl_is_a_clear_error(monkeypatch):
         select_platform()
 
 
+def test_blender_without_the_blender_extra_is_a_clear_error(monkeypatch):
+    """bpy and OpenEXR are the optional `blender` extra (make repro's pyrender run installs neither)."""
+    import importlib.util
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "bpy" else real_find_spec(name, *a))
+    with pytest.raises(RendererUnavailable, match=r"blender needs bpy, which the 'blender' extra installs.*\[blender\]"):
+        make_renderer(RenderConfig(backend="blender"))
+
+
 def textured_square() -> trimesh.Trimesh:
     """A unit square in the z = 0 plane facing +z, textured with four coloured quadrants."""
     from PIL import Image
