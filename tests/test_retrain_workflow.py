@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "tests" / "retrain_scenario.py"
-STAGES = ["meshes", "render", "split", "pack", "train", "evaluate", "report"]
+STAGES = ["meshes", "split", "render", "pack", "train", "evaluate", "report"]  # dvc.yaml: render reads the split
 
 
 def _can_isolate() -> str:
@@ -100,7 +100,7 @@ def test_learning_rate_change_reruns_train_evaluate_report_only(runs):
     run = by_name["lr"]
     assert run["exit"] == 0, run["output"][-3000:]
     assert executed(run) == ["train", "evaluate", "report"]
-    assert restored(run) == ["meshes", "render", "split", "pack"]
+    assert restored(run) == ["meshes", "split", "render", "pack"]
 
 
 def test_a_mesh_added_to_the_tracked_set_reruns_meshes_and_what_follows(runs):
