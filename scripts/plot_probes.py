@@ -1,6 +1,10 @@
 """Learning curves of training probes side by side: train-subset, validation and test mAE against step.
 
     python scripts/plot_probes.py docs/probes/base.json docs/probes/matchW.json --out docs/probes_curves.png
+                                  [--x pairs]
+
+``--x pairs``: against training pairs seen (step x the probe's ``train.batch_size``, params.yaml's
+when the probe does not override it), for probes of different batch sizes.
 
 Each JSON is what ``scripts/probe.py`` writes (``curve``: rows with step, train_mae, val_mae, test_mae).
 """
@@ -8,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -15,22 +20,32 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("probes", nargs="+", type=Path)
     parser.add_argument("--out", type=Path, default=Path("docs/probes_curves.png"))
+    parser.add_argument("--x", choices=("step", "pairs"), default="step")
     args = parser.parse_args()
+    from pipeline.params import load_params
+    default_batch = load_params(Path(__file__).resolve().parents[1] / "params.yaml").train.batch_size
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), dpi=110, sharey=True)
     for path in args.probes:
         probe = json.loads(path.read_text())
         rows = [r for r in probe["curve"] if r["step"] > 0]
+        batch = default_batch
+        for item in probe.get("overrides", []):
+            if item.startswith("train.batch_size="):
+                batch = int(item.split("=", 1)[1])
+        scale = batch if args.x == "pairs" else 1
         for ax, split in zip(axes, ("train", "val", "test")):
-            ax.plot([r["step"] for r in rows], [r[f"{split}_mae"] for r in rows], marker="o", label=probe["name"])
+            ax.plot([r["step"] * scale for r in rows], [r[f"{split}_mae"] for r in rows], marker="o", label=probe["name"])
     titles = ("training pairs (no augmentation)", "validation (seen categories)", "test (unseen categories)")
     for ax, title in zip(axes, titles):
         ax.set_title(title)
-        ax.set_xlabel("training step")
+        ax.set_xlabel("training step" if args.x == "step" else "training pairs seen")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean angular error (deg)")
     axes[-1].legend(fontsize=8)
