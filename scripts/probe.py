@@ -109,7 +109,8 @@ def main() -> int:
             losses = forward(to_device(batch, torch.device("cpu")))
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if cfg.grad_clip:  # 0 = off, as in training (clip_grad_norm_ at 0 would zero every gradient)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             schedule.step()
             if ema is not None:
