@@ -8,6 +8,7 @@ and the epoch it finished, and epoch ``e``'s sample order and augmentations deri
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import math
@@ -210,6 +211,37 @@ def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict) -> Non
     raise NonFiniteLoss(f"non-finite loss at step {step}: terms {terms}; batch pair_id {ids}")
 
 
+def optimisation_step(net: torch.nn.Module, batch: dict, step: int, optimizer: torch.optim.Optimizer,
+                      schedule: torch.optim.lr_scheduler.LRScheduler, cfg: TrainConfig,
+                      ema: AveragedModel | None = None, compiled: torch.nn.Module | None = None,
+                      autocast=None) -> dict[str, torch.Tensor]:
+    """One update of ``net`` (a :class:`LossModule`, maybe DDP-wrapped) on ``batch``: forward, NaN guard,
+    backward, clip (``cfg.grad_clip``; 0 = off), optimiser, schedule and weight average. Returns the losses.
+
+    ``train`` and ``scripts/probe.py`` both step through here, so a probe trains as the stage does.
+    ``compiled`` runs only full batches: its shapes are static, and a partial batch would compile again.
+    """
+    forward = compiled if compiled is not None and len(batch["dR"]) == cfg.batch_size else net
+    with autocast if autocast is not None else contextlib.nullcontext():
+        losses = forward(batch)
+    check_finite(losses, step, batch)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if cfg.grad_clip:  # clip_grad_norm_ at max_norm 0 would zero every gradient
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+    optimizer.step()
+    schedule.step()
+    if ema is not None:
+        ema.update_parameters(_unwrap(net))
+    return losses
+
+
+def _unwrap(net: torch.nn.Module) -> torch.nn.Module:
+    """The model inside a LossModule, itself maybe inside DistributedDataParallel."""
+    net = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
+    return net.model
+
+
 @torch.no_grad()
 def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torch.device,
                     views: str | None = None) -> dict[str, np.ndarray]:
@@ -282,18 +314,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
         seen, tick = 0, time.perf_counter()
         for batch, _ in zip(train_loader, range(steps_per_epoch)):
             batch = to_device(batch, device)
-            forward = compiled if compiled is not None and len(batch["dR"]) == cfg.batch_size else net
-            with autocast:
-                losses = forward(batch)
-            check_finite(losses, step, batch)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
-            schedule.step()
-            if ema is not None:
-                ema.update_parameters(model)
+            losses = optimisation_step(net, batch, step, optimizer, schedule, cfg, ema, compiled, autocast)
             step += 1
             seen += len(batch["dR"])
             bar.update(1)

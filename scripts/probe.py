@@ -23,8 +23,8 @@ from pipeline.loader import augment_options, make_loader
 from pipeline.params import load_params
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose
-from sacpose.training import (LossModule, compile_step, make_ema, make_optimizer, make_schedule, rotation_errors,
-                              seed_everything, to_device)
+from sacpose.training import (LossModule, compile_step, make_ema, make_optimizer, make_schedule, optimisation_step,
+                              rotation_errors, seed_everything, to_device)
 
 
 def parse_value(text: str):
@@ -105,16 +105,8 @@ def main() -> int:
         train_loader.dataset.set_epoch(epoch)
         model.train()
         for batch in train_loader:
-            forward = compiled if compiled is not None and len(batch["dR"]) == cfg.batch_size else net
-            losses = forward(to_device(batch, torch.device("cpu")))
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if cfg.grad_clip:  # 0 = off, as in training (clip_grad_norm_ at 0 would zero every gradient)
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
-            schedule.step()
-            if ema is not None:
-                ema.update_parameters(model)
+            losses = optimisation_step(net, to_device(batch, torch.device("cpu")), step, optimizer, schedule, cfg, ema,
+                                       compiled)
             step += 1
             if step % 50 == 0:
                 logging.info("step %d %s", step, {k: round(float(v), 3) for k, v in losses.items()})

@@ -9,7 +9,8 @@ import torch.multiprocessing as mp
 from torch.utils.data import DataLoader, Dataset
 
 from sacpose.model import SACPose
-from sacpose.training import COMPILE_MIN_STEPS, LossModule, NonFiniteLoss, TrainConfig, compile_step, train
+from sacpose.training import (COMPILE_MIN_STEPS, LossModule, NonFiniteLoss, TrainConfig, compile_step, make_optimizer,
+                              make_schedule, optimisation_step, train)
 from tests.tiny import TINY_LOSS, TINY_MODEL
 
 TINY = TINY_MODEL
@@ -137,6 +138,30 @@ def test_nan_loss_stops_with_step_ids_and_terms(tmp_path):
     model.compute_losses = poisoned
     with pytest.raises(NonFiniteLoss, match=r"step 0: terms .*'rot': nan.*pair_id \[\d+, \d+, \d+, \d+\]"):
         train(model, DataLoader(RandomPairs(), batch_size=4), _cfg(), tmp_path / "last.pt", "fp")
+
+
+def test_grad_clip_zero_is_off_and_a_positive_norm_clips(tmp_path):
+    """One step from the same weights and batch. grad_clip 0 is off: the same weights as a clip no norm
+    reaches (clip_grad_norm_ at max_norm 0 would zero every gradient, and AdamW would not move at all).
+    A positive grad_clip leaves the gradient the step used at that norm."""
+    batch = next(iter(DataLoader(RandomPairs(), batch_size=4)))
+
+    def one_step(grad_clip):
+        cfg = _cfg(grad_clip=grad_clip, weight_decay=0.0, schedule="constant")
+        model = _model()
+        optimizer = make_optimizer(model, cfg)
+        optimisation_step(LossModule(model), batch, 0, optimizer, make_schedule(optimizer, cfg, 1), cfg)
+        grad_norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None]))
+        return model.state_dict(), float(grad_norm)
+
+    initial = _model().state_dict()
+    off, off_norm = one_step(0.0)
+    unreached, _ = one_step(1e9)
+    assert any(not torch.equal(off[k], initial[k]) for k in initial)
+    assert all(torch.equal(off[k], unreached[k]) for k in initial)
+    assert off_norm > 1e-2
+    _, clipped_norm = one_step(off_norm / 10)
+    assert clipped_norm == pytest.approx(off_norm / 10, rel=1e-4)
 
 
 def test_compile_auto_only_for_runs_long_enough_to_pay_for_it():
