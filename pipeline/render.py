@@ -1,4 +1,4 @@
-"""Stage ``render``: every usable object of the mesh index -> view shards with masks and rotations.
+"""Stage ``render``: the mesh index's usable objects that the split uses -> view shards, masks, rotations.
 
     python -m pipeline.render [--params params.yaml] [--part I/N] --index data/meshes/index.parquet
                               [--split data/split.json] --out data/views [--work DIR] [--workers W]
