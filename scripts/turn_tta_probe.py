@@ -1,7 +1,7 @@
 """Test-time in-plane turns: the query also turned by small angles after its canonical turn, each answer
 turned back, and the chordal mean of all of them. No training.
 
-    python scripts/turn_tta_probe.py MODEL data/shards/test [--angles 0,10,-10,20,-20] [--out J]
+    python scripts/turn_tta_probe.py MODEL data/shards/test [--angles 0,10,-10,20,-20] [--turn-views swap] [--out J]
 
 Each turn is one more call of ``SACPose.estimate`` (the model's test-time views each), so five angles
 cost five times the model's evaluation. The query turned counter-clockwise on screen by ``a`` has
@@ -41,6 +41,8 @@ def main() -> int:
     parser.add_argument("model", type=Path)
     parser.add_argument("split_dir", type=Path)
     parser.add_argument("--angles", default="0,10,-10,20,-20", help="query turns in degrees, counter-clockwise")
+    parser.add_argument("--turn-views", default=None, choices=("given", "swap", "mirror_swap"),
+                        help="test-time views of the turned queries (default the model's); the turn 0 keeps the model's")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     angles = [float(a) for a in args.angles.split(",")]
@@ -55,7 +57,8 @@ def main() -> int:
             for a in angles:
                 turned = turn_counter_clockwise(query, a) if a else query
                 undo = rot_z(torch.full((len(dR_gt),), math.radians(a), dtype=torch.float64)).mT
-                answers.append(model.estimate(turned, batch["ref"])["dR"].double() @ undo)  # (B, 3, 3)
+                views = args.turn_views if a else None
+                answers.append(model.estimate(turned, batch["ref"], views)["dR"].double() @ undo)  # (B, 3, 3)
                 errors[str(a)].append(angular_error_deg(dR_gt, answers[-1]))
             errors["mean"].append(angular_error_deg(dR_gt, chordal_mean(torch.stack(answers))))
     table = {}
@@ -67,6 +70,7 @@ def main() -> int:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"model": str(args.model), "split": str(args.split_dir), "angles": angles,
+                                        "turn_views": args.turn_views,
                                         "scores": table}, indent=1))
     return 0
 
