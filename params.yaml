@@ -74,7 +74,7 @@ model:
   mlp_ratio: 4.0  # hidden width of every MLP / embed_dim
   rope_base: 100.0  # RoPE frequency base (CroCo v2 uses RoPE100)
   backbone_weights: null  # local CroCo checkpoint for the backbone; None = random init
-  interaction_depth: 2  # feature interaction blocks L
+  interaction_depth: 1  # feature interaction blocks L; 1 with correspondence_depth 1 and fine_depth 1 (against 2, 3, 0): 1.4 deg better on validation, 0.5 on unseen categories, for 0.96x a step (docs/probes.md, thirteenth stop)
   interaction_heads: 4  # feature interaction attention heads
   keypoints: dense  # every patch (ablation "dense"; at a 4x4 grid 48 learned queries oversample 16 patches at 2.3x the cost) | learned (paper) | random
   n_kpt: 48  # number of keypoints N_kpt (ignored for keypoints=dense)
@@ -83,7 +83,7 @@ model:
   keypoint_tau: 0.1  # temperature of the cosine-similarity heatmap softmax
   splat_sigma: 0.15  # Gaussian splat sigma in [0, 1] image units
   decoder_dim: 64  # channels of the first upsampling stage (halved per stage, min 16)
-  correspondence_depth: 3  # correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP); 3 against 2: 0.7 deg better on unseen categories and 0.6 on the seen ones at the default's steps, for 1.13x a step (docs/probes.md)
+  correspondence_depth: 1  # correspondence blocks on the 4x4 tokens (RoPE self-attn, RoPE cross-attn, MLP); the cross-image blocks now run on the 8x8 cells (fine_depth)
   correspondence_heads: 4  # correspondence attention heads
   self_attention: true  # self-attention among query keypoints (ablation 'w/o Self')
   cross_attention: true  # cross-attention to reference keypoints (ablation 'w/o Cross')
@@ -93,7 +93,7 @@ model:
   svd_centre: true  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin: a centre misjudged by one image's monocular points does not bias dR (docs/probes.md)
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
-  fine_depth: 0  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0)
+  fine_depth: 1  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0): LoFTR's fine level, paid for by one interaction and two correspondence blocks fewer
   cross_rope: true  # RoPE on both sides of every cross-attention between the two images; false: they attend without positions (no prior on where a match lies)
   cell_position: true  # a sinusoidal code of each cell's (u, v) in its feature; false: the cells match by appearance and context alone (the lift keeps its own code)
   match_tau: 0.05  # temperature of the cosine match logits (points=match)

@@ -36,7 +36,7 @@ model:
   mlp_ratio: 4.0
   rope_base: 100.0
   backbone_weights:
-  interaction_depth: 2
+  interaction_depth: 1
   interaction_heads: 4
   keypoints: dense
   n_kpt: 48
@@ -45,7 +45,7 @@ model:
   keypoint_tau: 0.1
   splat_sigma: 0.15
   decoder_dim: 64
-  correspondence_depth: 3
+  correspondence_depth: 1
   correspondence_heads: 4
   self_attention: true
   cross_attention: true
@@ -56,7 +56,7 @@ model:
   svd_centre: true
   points: match
   match_grid: 8
-  fine_depth: 0
+  fine_depth: 1
   cross_rope: true
   cell_position: true
   match_tau: 0.05

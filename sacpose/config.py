@@ -46,7 +46,7 @@ class ModelConfig:
     rope_base: float = _f(100.0, 1.0, 1e5, "RoPE frequency base (CroCo v2 uses RoPE100)")
     backbone_weights: Optional[str] = _f(None, help="local CroCo checkpoint for the backbone; None = random init")
     # --- feature interaction (self-attn, cross-attn, MLP; shared by both images) -----------
-    interaction_depth: int = _f(2, 0, 12, "feature interaction blocks L")
+    interaction_depth: int = _f(1, 0, 12, "feature interaction blocks L")
     interaction_heads: int = _f(4, 1, 32, "feature interaction attention heads")
     # --- structure-aware keypoint extraction ----------------------------------------------
     keypoints: Literal["learned", "dense", "random"] = _f(
@@ -59,7 +59,7 @@ class ModelConfig:
     splat_sigma: float = _f(0.15, 1e-3, 1.0, "Gaussian splat sigma in [0, 1] image units")
     decoder_dim: int = _f(64, 8, 1024, "channels of the first upsampling stage (halved per stage, min 16)")
     # --- structure-aware correspondence estimation ----------------------------------------
-    correspondence_depth: int = _f(3, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
+    correspondence_depth: int = _f(1, 1, 12, "correspondence blocks (RoPE self-attn, RoPE cross-attn, MLP)")
     correspondence_heads: int = _f(4, 1, 32, "correspondence attention heads")
     self_attention: bool = _f(True, help="self-attention among query keypoints (ablation 'w/o Self')")
     cross_attention: bool = _f(True, help="cross-attention to reference keypoints (ablation 'w/o Cross')")
@@ -83,7 +83,7 @@ class ModelConfig:
                     "match = x^R a soft match among the reference keypoints' own object-centred points")
     match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
                                   "0 = the token grid (sacpose/fine_grid.py)")
-    fine_depth: int = _f(0, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
+    fine_depth: int = _f(1, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
     cross_rope: bool = _f(True, help="RoPE on both sides of every cross-attention between the two images (interaction, "
                                      "correspondence, fine cells); False: those attend without positions")
