@@ -8,7 +8,8 @@ them alike. The ratio to the default is what a probe's extra or saved training t
     python bench/step_variants.py [--out metrics/bench_step_variants.json] [--threads 2] [--rounds 6]
         [--variant NAME:key=value,key=value ...]
 
-Without ``--variant`` it measures the block reallocations of the thirteenth stop (docs/probes.md).
+Without ``--variant`` it measures the previous default and the block reallocations of the thirteenth
+stop against the current default (docs/probes.md).
 """
 
 from __future__ import annotations
@@ -31,42 +32,29 @@ from bench.model import PARAMS, make_batch  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
 from sacpose import SACPose  # noqa: E402
 from sacpose.training import LossModule, make_optimizer, seed_everything  # noqa: E402
+from scripts.probe import apply_overrides  # noqa: E402
 
 BASELINE = "default"
-DEFAULT_VARIANTS = (
-    "i1c4:model.interaction_depth=1,model.correspondence_depth=4",
-    "i1c1f1:model.interaction_depth=1,model.correspondence_depth=1,model.fine_depth=1",
-    "i1c3:model.interaction_depth=1",
-    "bb1c4:model.depth=1,model.correspondence_depth=4",
+DEFAULT_VARIANTS = (  # against the thirteenth stop's default (1 interaction, 1 correspondence, 1 fine block)
+    "previous:model.interaction_depth=2,model.correspondence_depth=3,model.fine_depth=0",
+    "i1c4:model.correspondence_depth=4,model.fine_depth=0",
+    "fine0:model.fine_depth=0",
     "mlp2:model.mlp_ratio=2",
 )
 
 
-def parse_variant(spec: str) -> tuple[str, dict[str, object]]:
-    """'name:a.b=1,c.d=x' -> ('name', {'a.b': 1, 'c.d': 'x'})."""
+def parse_variant(spec: str) -> tuple[str, list[str]]:
+    """'name:a.b=1,c.d=x' -> ('name', ['a.b=1', 'c.d=x'])."""
     name, _, settings = spec.partition(":")
-    if not name or not settings:
+    items = settings.split(",") if settings else []
+    if not name or not items or not all("=" in item for item in items):
         raise SystemExit(f"--variant {spec!r}: expected NAME:key=value[,key=value]")
-    overrides = {}
-    for item in settings.split(","):
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--variant {spec!r}: {item!r} is not key=value")
-        overrides[key] = yaml.safe_load(value)
-    return name, overrides
+    return name, items
 
 
-def variant_params(raw: dict, overrides: dict[str, object]):
-    """params.yaml's mapping with dotted overrides, validated by pipeline.params like any params file."""
-    raw = copy.deepcopy(raw)
-    for key, value in overrides.items():
-        node = raw
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node[part]
-        if leaf not in node:
-            raise SystemExit(f"unknown params key {key}")
-        node[leaf] = value
+def variant_params(raw: dict, overrides: list[str]):
+    """params.yaml's mapping with a probe's key=value overrides, validated by pipeline.params like any params file."""
+    raw = apply_overrides(copy.deepcopy(raw), overrides)
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
         yaml.safe_dump(raw, f)
     try:
@@ -129,7 +117,7 @@ def main() -> None:
     median = {n: statistics.median(v.step_s) for n, v in variants.items()}
     result = {"baseline": BASELINE, "threads": args.threads, "rounds": args.rounds, "steps_per_round": args.steps,
               "batch_size": base.train.batch_size, "load_avg_1min_at_end": os.getloadavg()[0],
-              "overrides": {n: specs.get(n, {}) for n in variants},
+              "overrides": {n: specs.get(n, []) for n in variants},
               "parameters": {n: v.parameters for n, v in variants.items()},
               "train_step_s_median": median,
               "ratio_to_default": {n: median[n] / median[BASELINE] for n in variants}}
