@@ -94,6 +94,9 @@ model:
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
   fine_depth: 1  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0): LoFTR's fine level, paid for by one interaction and two correspondence blocks fewer
+  refine_grid: 0  # > 0 (16, twice match_grid): each query sub-cell of the stem's 16x16 map matched again within a window around its 8x8 cell's best match, and dR solved on the sub-cells (LoFTR's fine level at 256 x W^2 logits, not a dense 256 x 256); 0 = off (sacpose/refine.py)
+  refine_dim: 64  # feature width of the sub-cells (model.refine_grid)
+  refine_window: 4  # reference sub-cells per side of each window: the best cell's 2 x 2 and a ring of one (model.refine_grid)
   cross_rope: true  # RoPE on both sides of every cross-attention between the two images; false: they attend without positions (no prior on where a match lies)
   cell_position: true  # a sinusoidal code of each cell's (u, v) in its feature; false: the cells match by appearance and context alone (the lift keeps its own code)
   match_tau: 0.05  # temperature of the cosine match logits (points=match)

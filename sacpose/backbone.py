@@ -34,8 +34,8 @@ class PatchEmbed(nn.Module):
         super().__init__()
         self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, None]:
-        return self.proj(img).flatten(2).transpose(1, 2), None  # (B, N, C); no finer map
+    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        return self.proj(img).flatten(2).transpose(1, 2), {}  # (B, N, C); no finer map
 
 
 class ConvPatchEmbed(nn.Module):
@@ -60,13 +60,13 @@ class ConvPatchEmbed(nn.Module):
 
         self.widths = widths
 
-    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """-> tokens (B, N, C) and the stem's output at keep_size x keep_size (None when 0)."""
-        x, kept = img, None
+    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        """-> tokens (B, N, C) and the stem's output at each side in ``keep``, {side: (B, Cs, side, side)}."""
+        x, kept = img, {}
         for layer in self.stem:
             x = layer(x)
-            if keep_size and x.shape[-1] == keep_size:
-                kept = x  # ends as the last layer's output at that size: the stage's
+            if x.shape[-1] in keep:
+                kept[x.shape[-1]] = x  # ends as the last layer's output at that size: the stage's
         return self.proj(x).flatten(2).transpose(1, 2), kept
 
 
@@ -88,14 +88,14 @@ class ViTBackbone(nn.Module):
         """Channels of the conv stem's map at size x size."""
         return self.patch_embed.widths[(self.image_size // size).bit_length() - 2]
 
-    def forward(self, img: torch.Tensor, keep_size: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and, for keep_size > 0, the conv
-        stem's map (B, Cs, keep_size, keep_size) (model.match_grid)."""
+    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and the conv stem's map at each side
+        in ``keep``: {side: (B, Cs, side, side)} (model.match_grid, model.refine_grid)."""
         if img.shape[-3:] != (3, self.image_size, self.image_size):
             raise ValueError(f"backbone expects (B, 3, {self.image_size}, {self.image_size}) images, "
                              f"got {tuple(img.shape)}")
         img = (img - self.mean) / self.std
-        x, kept = self.patch_embed(img, keep_size)  # (B, N, C)
+        x, kept = self.patch_embed(img, keep)  # (B, N, C)
         rope = self.rope(self.pos)  # once per forward, shared by every block
         for blk in self.enc_blocks:
             x = blk(x, rope)

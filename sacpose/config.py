@@ -85,6 +85,13 @@ class ModelConfig:
                                   "0 = the token grid (sacpose/fine_grid.py)")
     fine_depth: int = _f(1, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
+    refine_grid: int = _f(0, 0, 1024, "sub-cells per side of a sparse refinement on the stem's next finer map "
+                                      "(2 x model.match_grid): each query sub-cell matched only within a window around "
+                                      "its cell's best match, and the rotation solved on the sub-cells; 0 = off "
+                                      "(sacpose/refine.py)")
+    refine_dim: int = _f(64, 8, 2048, "feature width of the refinement's sub-cells (model.refine_grid)")
+    refine_window: int = _f(4, 2, 64, "reference sub-cells per side of a query sub-cell's window (even: the best "
+                                      "cell's 2 x 2 sub-cells and a ring; model.refine_grid)")
     cross_rope: bool = _f(True, help="RoPE on both sides of every cross-attention between the two images (interaction, "
                                      "correspondence, fine cells); False: those attend without positions")
     cell_position: bool = _f(True, help="a sinusoidal code of each cell's (u, v) in its feature (model.match_grid); "
@@ -114,12 +121,21 @@ class ModelConfig:
         if self.backbone_weights and self.patch_embed != "linear":
             raise ValueError("model.patch_embed must be 'linear' with model.backbone_weights: "
                              "CroCo checkpoints hold a linear patch projection")
+        stages = self.stem_sizes
         if self.match_grid:
-            stages = {self.image_size >> k for k in range(1, self.patch_size.bit_length() - 1)}
             if self.patch_embed != "conv" or self.match_grid not in stages or self.points != "match":
                 raise ValueError(f"model.match_grid={self.match_grid} needs model.patch_embed=conv, model.points=match "
                                  f"and a stem stage of that size: one of {sorted(stages)} at image_size "
                                  f"{self.image_size}, patch_size {self.patch_size}")
+        if self.refine_grid:
+            if (not self.match_grid or self.refine_grid != 2 * self.match_grid or self.refine_grid not in stages
+                    or self.matcher == "sinkhorn"):
+                raise ValueError(f"model.refine_grid={self.refine_grid} needs model.match_grid > 0 at half its size "
+                                 f"(got {self.match_grid}), a stem stage of that size (one of {sorted(stages)}) and "
+                                 f"model.matcher softmax or dual_softmax (got {self.matcher})")
+            if self.refine_window % 2 or self.refine_window > self.refine_grid:
+                raise ValueError(f"model.refine_window={self.refine_window} must be even and at most "
+                                 f"model.refine_grid={self.refine_grid}")
         if self.match_context and self.points != "match":
             raise ValueError("model.match_context needs model.points=match")
         for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
@@ -129,9 +145,15 @@ class ModelConfig:
                                  f"head dim divisible by 4 (2D RoPE rotates pairs in a y half and an x half)")
 
     @property
+    def stem_sizes(self) -> set[int]:
+        """Sides of the conv stem's maps (stride 2 to patch_size / 2): where match and refine cells can live."""
+        return {self.image_size >> k for k in range(1, self.patch_size.bit_length() - 1)}
+
+    @property
     def points_grid(self) -> int:
-        """Cells per side of the grid the pose head's points live on (and L_geo's targets)."""
-        return self.match_grid or self.grid_size
+        """Cells per side of the grid the pose head's points live on (and L_geo's targets; with
+        model.refine_grid the sub-cells, pooled to the cells for the coarse level's losses)."""
+        return self.refine_grid or self.match_grid or self.grid_size
 
     @property
     def grid_size(self) -> int:

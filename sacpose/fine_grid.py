@@ -29,6 +29,32 @@ def cell_centres(cells: int) -> torch.Tensor:
     return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
 
 
+def cell_mlp_local(mlp: Mlp, stem_map: torch.Tensor, stem_width: int, coarse_dim: int,
+                   code: torch.Tensor | None) -> torch.Tensor:
+    """The first layer of a cell MLP over [stem feature | upsampled coarse feature | position code]
+    on each cell's own inputs, with its bias: stem_map (B, Cs, g, g), code (M, P) or None -> (B, M, H)."""
+    w = mlp.fc1.weight  # (H, Cs + C [+ P]): [stem | coarse | position] columns
+    x = F.linear(stem_map.flatten(2).transpose(1, 2), w[:, :stem_width], mlp.fc1.bias)  # (B, M, H)
+    if code is not None:
+        x = x + F.linear(code, w[:, stem_width + coarse_dim:])  # (M, H) broadcast over B
+    return x
+
+
+def cell_mlp(mlp: Mlp, norm: nn.Module, local: torch.Tensor, coarse: torch.Tensor, coarse_side: int,
+             cells: int, stem_width: int) -> torch.Tensor:
+    """local (B, M, H) from :func:`cell_mlp_local`, coarse (B, n, C) on a coarse_side^2 grid -> (B, M, out).
+
+    The first layer's coarse columns run on the n coarse rows before the bilinear upsampling rather
+    than on the M cells after it: bilinear weights sum to one, so the two are equal, with M / n
+    times fewer rows."""
+    B, _, C = coarse.shape
+    h = F.linear(coarse, mlp.fc1.weight[:, stem_width:stem_width + C])  # (B, n, H)
+    h = h.transpose(1, 2).reshape(B, -1, coarse_side, coarse_side)  # (B, H, side, side)
+    up = F.interpolate(h, size=cells, mode="bilinear", align_corners=False)  # (B, H, g, g)
+    hidden = local + up.flatten(2).transpose(1, 2)  # (B, M, H) = fc1([stem, up(coarse), code])
+    return norm(mlp.fc2(mlp.act(hidden)))  # (B, M, out)
+
+
 class FineGrid(nn.Module):
     def __init__(self, cfg: ModelConfig, stem_width: int):
         super().__init__()
@@ -47,26 +73,13 @@ class FineGrid(nn.Module):
     def local(self, stem_map: torch.Tensor) -> torch.Tensor:
         """stem_map (B, Cs, g, g) -> (B, M, H): the MLP's first layer on each cell's own inputs (its stem
         feature and position code) with its bias; computed once per image, shared by both calls of forward."""
-        w, Cs = self.mlp.fc1.weight, self.stem_width  # (H, Cs + C [+ 2 + 4 F]): [stem | token | position] columns
-        x = F.linear(stem_map.flatten(2).transpose(1, 2), w[:, :Cs], self.mlp.fc1.bias)  # (B, M, H)
-        if self.position:
-            code = positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs)  # (M, 2 + 4 F)
-            x = x + F.linear(code, w[:, Cs + self.dim:])  # (M, H) broadcast over B
-        return x
+        code = positional_encoding(2.0 * self.uv - 1.0, self.pe_freqs) if self.position else None  # (M, 2 + 4 F)
+        return cell_mlp_local(self.mlp, stem_map, self.stem_width, self.dim, code)
 
     def forward(self, local: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        """local (B, M, H) from ``local``, tokens (B, N, C) on the token grid -> cell features (B, M, C).
-
-        The MLP of [stem feature, bilinearly upsampled token, position code], with the first layer's
-        token columns applied on the N tokens before upsampling rather than on the M cells after it:
-        bilinear weights sum to one, so the two are equal, and at 16x16 cells this is 16x fewer rows."""
-        B, N, C = tokens.shape
-        Cs = self.stem_width
-        coarse = F.linear(tokens, self.mlp.fc1.weight[:, Cs:Cs + C])  # (B, N, H)
-        coarse = coarse.transpose(1, 2).reshape(B, -1, self.grid, self.grid)  # (B, H, grid, grid)
-        up = F.interpolate(coarse, size=self.cells, mode="bilinear", align_corners=False)  # (B, H, g, g)
-        hidden = local + up.flatten(2).transpose(1, 2)  # (B, M, H) = fc1([stem, up(tokens), code])
-        return self.norm(self.mlp.fc2(self.mlp.act(hidden)))  # (B, M, C)
+        """local (B, M, H) from ``local``, tokens (B, N, C) on the token grid -> cell features (B, M, C):
+        the MLP of [stem feature, bilinearly upsampled token, position code] (:func:`cell_mlp`)."""
+        return cell_mlp(self.mlp, self.norm, local, tokens, self.grid, self.cells, self.stem_width)  # (B, M, C)
 
     def refine(self, query_cells: torch.Tensor, ref_cells: torch.Tensor) -> torch.Tensor:
         """(D, M, C) query cells attend to themselves and to the reference cells (D, M, C) -> (D, M, C)."""

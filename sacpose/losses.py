@@ -108,6 +108,25 @@ def matchability_loss(confidence_logits: torch.Tensor, logits: torch.Tensor, tar
     return F.binary_cross_entropy_with_logits(confidence_logits, torch.where(targets >= 0, prob, torch.zeros_like(prob)))
 
 
+def pool_surface_points(points: torch.Tensor, weight: torch.Tensor, grid: int, factor: int
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Surface points (D, grid^2, 3) and weights (D, grid^2) of sub-cells -> those of the cells of
+    factor x factor sub-cells: the weighted mean point and the mean weight (an object fraction)."""
+    D, g = points.shape[0], grid // factor
+    w = weight.view(D, g, factor, g, factor)
+    total = w.sum(dim=(2, 4))  # (D, g, g)
+    sums = (points.view(D, g, factor, g, factor, 3) * w[..., None]).sum(dim=(2, 4))  # (D, g, g, 3)
+    pooled = sums / total.clamp_min(1e-6)[..., None]
+    return pooled.reshape(D, g * g, 3), (total / factor ** 2).reshape(D, g * g)
+
+
+def window_targets(targets: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+    """Sub-cell match targets (D, M) (-1 = none) -> their position in each row's window (D, M, W)
+    of sub-cell indices, -1 where the true sub-cell lies outside it."""
+    hit = window == targets[..., None]  # (D, M, W)
+    return torch.where(hit.any(dim=-1), hit.to(torch.uint8).argmax(dim=-1), torch.full_like(targets, -1))
+
+
 def rotation_loss(dR: torch.Tensor, dR_gt: torch.Tensor) -> torch.Tensor:
     """(B, 3, 3), (B, 3, 3) -> scalar L1 distance of the 6D representations."""
     return (matrix_to_rotation_6d(dR) - matrix_to_rotation_6d(dR_gt)).abs().sum(-1).mean()
@@ -142,13 +161,15 @@ def keypoint_targets(patch_values: torch.Tensor, heatmap: Optional[torch.Tensor]
 
 def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.Tensor,
                dR_gt: torch.Tensor, cfg: LossConfig, perceptual: Optional[nn.Module] = None,
-               surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> dict[str, torch.Tensor]:
+               surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
+               sub_surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> dict[str, torch.Tensor]:
     """Every loss term of a symmetric forward.
 
     out: SACPose outputs with image-side tensors stacked (2B, ...) [query; ref] and direction-wise
     tensors stacked (2B, ...) [query-as-query; ref-as-query]; images (2B, 3, S, S), masks
     (2B, 1, S, S), dR_gt (2B, 3, 3) = [R_ref R_q^T; R_q R_ref^T]; surface = (per-patch surface points
-    (2B, N, 3), weights (2B, N)) of [query; ref] for L_geo (None: no L_geo).
+    (2B, N, 3), weights (2B, N)) of [query; ref] for L_geo (None: no L_geo); sub_surface the same on
+    the sub-cells of model.refine_grid, for their L_geo and L_match ("refine_geo", "refine_match").
     Returns the weighted total "loss", the unweighted terms and "rot_error_deg" (no grad,
     query-as-query direction).
     """
@@ -185,10 +206,20 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
                 match = match_loss(out["match_logits"], targets, out.get("match_log_prob"), soft)
                 if cfg.matchability_weight > 0 and "confidence_logits" in out:
                     matchability = matchability_loss(out["confidence_logits"], out["match_logits"], targets)
+    refine_geo = refine_match = zero
+    if sub_surface is not None and cfg.geometry_weight > 0 and "refine_logits" in out:
+        target, weight = sub_surface  # (2B, M', 3), (2B, M')
+        refine_geo = geometry_loss(out["refine_points_query"], out["refine_points_ref"], target, weight, dR_gt)
+        if cfg.match_weight > 0:
+            sub_targets = match_targets(target, weight, target.roll(B, dims=0), weight.roll(B, dims=0), dR_gt,
+                                        cfg.match_radius)  # (2B, M') the true reference sub-cell
+            refine_match = match_loss(out["refine_logits"], window_targets(sub_targets, out["refine_window"]))
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
-            + cfg.geometry_weight * geo + cfg.match_weight * match + cfg.matchability_weight * matchability)
+            + cfg.geometry_weight * (geo + refine_geo) + cfg.match_weight * (match + refine_match)
+            + cfg.matchability_weight * matchability)
     with torch.no_grad():
         err = angular_error_deg(out["dR"][:B], dR_gt[:B]).mean()
     return {"loss": loss, "rec": rec.detach(), "mask": mask.detach(), "rot": rot.detach(),
             "pts": pts.detach(), "geo": geo.detach(), "match": match.detach(), "matchability": matchability.detach(),
-            "rot_error_deg": err}
+            "rot_error_deg": err, **({"refine_geo": refine_geo.detach(), "refine_match": refine_match.detach()}
+                                     if sub_surface is not None else {})}

@@ -23,11 +23,12 @@ from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
+from .refine import SubCellRefinement
 from .geometry import chordal_mean, mirror_rotation
 from .heads import build_pose_head
 from .interaction import FeatureInteraction, swap_pair
 from .keypoints import build_keypoint_extractor
-from .losses import total_loss
+from .losses import pool_surface_points, total_loss
 from .mask_head import MaskHead
 from .perceptual import build_perceptual
 from .preprocess import image_to_float, mask_to_float
@@ -53,6 +54,7 @@ class SACPose(nn.Module):
         self.decoder = ReconstructionDecoder(cfg) if loss.rec_weight > 0 else None
         self.correspondence = CorrespondenceEstimator(cfg)
         self.fine = FineGrid(cfg, self.backbone.stem_width(cfg.match_grid)) if cfg.match_grid else None
+        self.subcells = SubCellRefinement(cfg, self.backbone.stem_width(cfg.refine_grid)) if cfg.refine_grid else None
         self.pose_head = build_pose_head(cfg)
         self.perceptual = build_perceptual(loss)  # None unless loss.vgg_weights is set
         grid_uv = positions_to_uv(self.backbone.pos, cfg.grid_size, cfg.grid_size)
@@ -74,7 +76,8 @@ class SACPose(nn.Module):
         B = query_img.shape[0]
         query_img, ref_img = image_to_float(query_img), image_to_float(ref_img)
         pos = self.backbone.pos
-        x, stem_map = self.backbone(torch.cat([query_img, ref_img], dim=0), self.cfg.match_grid)  # (2B, N, C)
+        keep = tuple(side for side in (self.cfg.match_grid, self.cfg.refine_grid) if side)
+        x, stem_maps = self.backbone(torch.cat([query_img, ref_img], dim=0), keep)  # (2B, N, C), {side: map}
         x = self.interaction(x, pos)  # (2B, N, C)
         mask_logits, patch_mask = self.mask_head(x, pos)  # (2B, 1, S, S), (2B, N, 1)
         x = x * patch_mask  # F' = F^(L) (.) M, each image with its own mask
@@ -92,7 +95,7 @@ class SACPose(nn.Module):
         f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (2B or B, K, C)
         image_feats, image_uv = kp.features, kp.uv  # (2B, K, C), (2B, K, 2) per image
         if self.fine is not None:  # match, lift and solve on the finer cells (model.match_grid)
-            stem_map = stem_map * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
+            stem_map = stem_maps[self.cfg.match_grid] * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
             local = self.fine.local(stem_map)  # (2B, M, H) each cell's own share, for both calls
             image_feats = self.fine(local, kp.features)  # (2B, M, C)
             image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
@@ -100,6 +103,12 @@ class SACPose(nn.Module):
             f_hat = self.fine.refine(f_hat, swap_pair(image_feats)[:len(f_hat)])  # model.fine_depth
         ref_feats = swap_pair(f_hat)[:D] if self.cfg.match_context else None  # (D, M, C)
         out.update(self.pose_head(f_hat[:D], uv_q[:D], image_feats, image_uv, ref_feats))  # dR (D, 3, 3), points, conf
+        if self.subcells is not None:  # match again on the sub-cells around each cell's match (model.refine_grid)
+            sub_mask = cell_mask(mask_logits, self.cfg.refine_grid)  # (2B, 1, g', g')
+            local = self.subcells.local(stem_maps[self.cfg.refine_grid] * sub_mask)  # (2B, M', R)
+            scores = out.get("match_log_prob", out["match_logits"])  # (D, M, M)
+            out["dR_cells"] = out["dR"]
+            out.update(self.subcells(local, f_hat[:D], image_feats, scores, out["confidence"], sub_mask.flatten(1)[:D]))
         return out
 
     @torch.no_grad()
@@ -148,11 +157,14 @@ class SACPose(nn.Module):
         out = self(images[:B], images[B:], symmetric=True)
         masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
-        surface = None
+        surface = sub_surface = None
         if "query_points" in batch:
             surface = (torch.cat([batch["query_points"], batch["ref_points"]], dim=0).to(images),
                        torch.cat([batch["query_points_weight"], batch["ref_points_weight"]], dim=0).to(images))
-        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual, surface)
+            if self.subcells is not None:  # the loader's points are the sub-cells'; the cells' are their pools
+                sub_surface = surface
+                surface = pool_surface_points(*surface, self.cfg.refine_grid, self.cfg.refine_grid // self.cfg.match_grid)
+        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual, surface, sub_surface)
 
     @property
     def needs_surface_points(self) -> bool:
