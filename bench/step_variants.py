@@ -104,12 +104,14 @@ def main() -> None:
     variants = {BASELINE: Variant(BASELINE, base, batches)}
     for name, overrides in specs.items():
         params = variant_params(raw, overrides)
-        if params.model.points_grid != base.model.points_grid or params.model.image_size != base.model.image_size:
-            raise SystemExit(f"variant {name}: changes the batch layout (model.image_size or match_grid); "
-                             "this bench feeds every variant the same batches")
-        variants[name] = Variant(name, params, batches)
+        if params.model.image_size != base.model.image_size:
+            raise SystemExit(f"variant {name}: changes model.image_size; this bench feeds every variant the same images")
+        own = batches if params.model.points_grid == base.model.points_grid else [  # the same images and
+            make_batch(base.train.batch_size, base.model.image_size, params.model.points_grid)  # rotations, the
+            for _ in range(args.steps)]  # surface points on the variant's own grid (model.refine_grid)
+        variants[name] = Variant(name, params, own)
     for v in variants.values():  # warm-up
-        v.step(batches[0])
+        v.step(v.batches[0])
     for r in range(args.rounds):
         for v in variants.values():
             v.time_round()

@@ -88,7 +88,9 @@ class SubCellRefinement(nn.Module):
         k = F.normalize(self.to_key(swap_pair(own)[:D]), dim=-1)  # (D, M, R)
         best = coarse_scores.detach().argmax(dim=-1)  # (D, m) each query cell's best reference cell
         window = window_cells(best[:, self.parent], self.coarse, self.cells, self.window)  # (D, M, W^2)
-        logits = torch.einsum("dmr,dmwr->dmw", q, gather_rows(k, window)) / self.tau  # (D, M, W^2)
+        # all M x M similarities in one matmul, then the window's: cheaper on a CPU than gathering
+        # W^2 keys per sub-cell (D M W^2 R floats, and their scatter in the backward)
+        logits = (q @ k.mT).gather(2, window) / self.tau  # (D, M, W^2)
         x_r = torch.einsum("dmw,dmwk->dmk", logits.softmax(dim=-1), gather_rows(x_ref, window))  # (D, M, 3)
         conf = coarse_conf[:, self.parent] * query_mask  # (D, M)
         dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (D, 3, 3)
