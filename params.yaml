@@ -74,7 +74,7 @@ model:
   mlp_ratio: 4.0  # hidden width of every MLP / embed_dim
   rope_base: 100.0  # RoPE frequency base (CroCo v2 uses RoPE100)
   backbone_weights: null  # local CroCo checkpoint for the backbone; None = random init
-  interaction_depth: 1  # feature interaction blocks L; 1 with correspondence_depth 1 and fine_depth 1 (against 2, 3, 0): 1.4 deg better on validation, 0.5 on unseen categories, for 0.96x a step (docs/probes.md, thirteenth stop)
+  interaction_depth: 0  # feature interaction blocks L; 0 with fine_depth 2 (against 1 and 1): 3.5 deg better on validation and 4.2 on unseen categories over a whole run, for about 1.2x a step (docs/probes.md, fourteenth stop)
   interaction_heads: 4  # feature interaction attention heads
   keypoints: dense  # every patch (ablation "dense"; at a 4x4 grid 48 learned queries oversample 16 patches at 2.3x the cost) | learned (paper) | random
   n_kpt: 48  # number of keypoints N_kpt (ignored for keypoints=dense)
@@ -93,7 +93,7 @@ model:
   svd_centre: true  # wSVD about the weighted centroids of the two point sets (a translation allowed), not the origin: a centre misjudged by one image's monocular points does not bias dR (docs/probes.md)
   points: match  # ray = normalise([x, y, pseudo-depth]) (paper) | object = object-centred points in camera axes, supervised by depth | match = x^R a soft match among the reference's own points
   match_grid: 8  # cells per side of the correspondence grid on the conv stem's 8x8 map (64 matches, not 16 tokens); 0 = the token grid
-  fine_depth: 1  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0): LoFTR's fine level, paid for by one interaction and two correspondence blocks fewer
+  fine_depth: 2  # blocks of self-attention among the query cells and cross-attention to the reference cells before matching (match_grid > 0): LoFTR's fine level; all the cross-image work but one token block is here
   refine_grid: 0  # > 0 (16, twice match_grid): each query sub-cell of the stem's 16x16 map matched again within a window around its 8x8 cell's best match, and dR solved on the sub-cells (LoFTR's fine level at 256 x W^2 logits, not a dense 256 x 256); 0 = off (sacpose/refine.py)
   refine_dim: 64  # feature width of the sub-cells (model.refine_grid)
   refine_window: 4  # reference sub-cells per side of each window: the best cell's 2 x 2 and a ring of one (model.refine_grid)

@@ -46,7 +46,7 @@ class ModelConfig:
     rope_base: float = _f(100.0, 1.0, 1e5, "RoPE frequency base (CroCo v2 uses RoPE100)")
     backbone_weights: Optional[str] = _f(None, help="local CroCo checkpoint for the backbone; None = random init")
     # --- feature interaction (self-attn, cross-attn, MLP; shared by both images) -----------
-    interaction_depth: int = _f(1, 0, 12, "feature interaction blocks L")
+    interaction_depth: int = _f(0, 0, 12, "feature interaction blocks L")
     interaction_heads: int = _f(4, 1, 32, "feature interaction attention heads")
     # --- structure-aware keypoint extraction ----------------------------------------------
     keypoints: Literal["learned", "dense", "random"] = _f(
@@ -83,7 +83,7 @@ class ModelConfig:
                     "match = x^R a soft match among the reference keypoints' own object-centred points")
     match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
                                   "0 = the token grid (sacpose/fine_grid.py)")
-    fine_depth: int = _f(1, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
+    fine_depth: int = _f(2, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
     refine_grid: int = _f(0, 0, 1024, "sub-cells per side of a sparse refinement on the stem's next finer map "
                                       "(2 x model.match_grid): each query sub-cell matched only within a window around "
