@@ -36,7 +36,7 @@ model:
   mlp_ratio: 4.0
   rope_base: 100.0
   backbone_weights:
-  interaction_depth: 1
+  interaction_depth: 0
   interaction_heads: 4
   keypoints: dense
   n_kpt: 48
@@ -56,7 +56,7 @@ model:
   svd_centre: true
   points: match
   match_grid: 8
-  fine_depth: 1
+  fine_depth: 2
   cross_rope: true
   cell_position: true
   match_tau: 0.05
