@@ -8,8 +8,7 @@ them alike. The ratio to the default is what a probe's extra or saved training t
     python bench/step_variants.py [--out metrics/bench_step_variants.json] [--threads 2] [--rounds 6]
         [--variant NAME:key=value,key=value ...]
 
-Without ``--variant`` it measures the previous default and the block reallocations of the thirteenth
-stop against the current default (docs/probes.md).
+Without ``--variant`` it measures the previous defaults and the sub-cell level against the current default (docs/probes.md).
 """
 
 from __future__ import annotations
@@ -35,11 +34,11 @@ from sacpose.training import LossModule, make_optimizer, seed_everything  # noqa
 from scripts.probe import apply_overrides  # noqa: E402
 
 BASELINE = "default"
-DEFAULT_VARIANTS = (  # against the thirteenth stop's default (1 interaction, 1 correspondence, 1 fine block)
-    "previous:model.interaction_depth=2,model.correspondence_depth=3,model.fine_depth=0",
-    "i1c4:model.correspondence_depth=4,model.fine_depth=0",
-    "fine0:model.fine_depth=0",
+DEFAULT_VARIANTS = (  # against the fourteenth stop's default (0 interaction, 1 correspondence, 2 fine blocks)
+    "thirteenth:model.interaction_depth=1,model.fine_depth=1",
+    "tenth:model.interaction_depth=2,model.correspondence_depth=3,model.fine_depth=0",
     "mlp2:model.mlp_ratio=2",
+    "refine16:model.refine_grid=16",
 )
 
 
