@@ -201,7 +201,6 @@ stages:
       - evaluate
       - pack.seed
       - train.batch_size
-      - train.processes  # evaluate batches train.batch_size x train.processes pairs
       - train.device
     # cache: false outputs other than metrics and plots keep DVC from saving a stage to the run
     # cache, so metrics/plots (committed to git) is declared a plot and reports/ is cached.

@@ -125,8 +125,7 @@ loss:
 train:
   seed: 0
   epochs: 3  # 7113 steps of 16 pairs (the 37926 pairs of an epoch are distinct): 7140 steps instead of 6120 were 0.9 deg better on unseen categories (docs/probes.md); make repro takes about 29 min on a 2-core machine (29.0 in the tenth stop, 28.7 to 32.1 before its savings: README, "Time")
-  batch_size: 8  # pairs per step per process: 16 a step over the two processes
-  processes: 2  # training processes on this machine (DDP over torchrun --standalone, one thread each); the same pairs and augmentations each step as one process of 16 pairs, a step about 0.85x of one two-threaded process on 2 cores (docs/probes.md, fifteenth stop); 1 = this process
+  batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)
   weight_decay: 0.05

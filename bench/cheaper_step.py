@@ -109,7 +109,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     params = load_params(PARAMS)
-    batch_size, grid = params.train.pairs_per_step, params.model.points_grid
+    batch_size, grid = params.train.batch_size, params.model.points_grid
     batches = [make_batch(batch_size, params.model.image_size, grid) for _ in range(args.steps)]
     variants = {name: Variant(name, params, batches) for name in ("before", "after")}
     first = {}

@@ -98,7 +98,7 @@ def main() -> None:
     if BASELINE in specs:
         raise SystemExit(f"--variant name {BASELINE!r} is the baseline's")
     base = load_params(PARAMS)
-    batches = [make_batch(base.train.pairs_per_step, base.model.image_size, base.model.points_grid)
+    batches = [make_batch(base.train.batch_size, base.model.image_size, base.model.points_grid)
                for _ in range(args.steps)]
     variants = {BASELINE: Variant(BASELINE, base, batches)}
     for name, overrides in specs.items():
@@ -106,7 +106,7 @@ def main() -> None:
         if params.model.image_size != base.model.image_size:
             raise SystemExit(f"variant {name}: changes model.image_size; this bench feeds every variant the same images")
         own = batches if params.model.points_grid == base.model.points_grid else [  # the same images and
-            make_batch(base.train.pairs_per_step, base.model.image_size, params.model.points_grid)  # rotations, the
+            make_batch(base.train.batch_size, base.model.image_size, params.model.points_grid)  # rotations, the
             for _ in range(args.steps)]  # surface points on the variant's own grid (model.refine_grid)
         variants[name] = Variant(name, params, own)
     for v in variants.values():  # warm-up
@@ -117,7 +117,7 @@ def main() -> None:
         print(f"round {r + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
     median = {n: statistics.median(v.step_s) for n, v in variants.items()}
     result = {"baseline": BASELINE, "threads": args.threads, "rounds": args.rounds, "steps_per_round": args.steps,
-              "batch_size": base.train.pairs_per_step, "load_avg_1min_at_end": os.getloadavg()[0],
+              "batch_size": base.train.batch_size, "load_avg_1min_at_end": os.getloadavg()[0],
               "overrides": {n: specs.get(n, []) for n in variants},
               "parameters": {n: v.parameters for n, v in variants.items()},
               "train_step_s_median": median,

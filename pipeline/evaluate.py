@@ -141,7 +141,7 @@ def run_sift(dataset: PairDataset, seed: int, workers: int = 0, solve=sift_pairs
 
 
 def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device) -> MethodResult:
-    loader = make_loader(split_dir, model.cfg.image_size, params.train.pairs_per_step, workers=0, seed=params.pack.seed,
+    loader = make_loader(split_dir, model.cfg.image_size, params.train.batch_size, workers=0, seed=params.pack.seed,
                          rank=0, world_size=1, canonical=model.cfg.canonical_inplane)
     start = time.perf_counter()
     result = rotation_errors(model, loader, device)

@@ -54,7 +54,7 @@ def finetune(params: Params, root: str, objects: tuple[str, ...], init: Path, ou
         manifest = pack_real("train", views, pairs, Path(tmp) / "train", cfg.background, any_turn=True)
         log.info("fine-tuning %s on %d pairs of %d photos of %s (%s skipped)", init, manifest["counts"]["pairs"],
                  manifest["counts"]["views"], ", ".join(objects), read["skipped"] or "none")
-        loader = make_loader(Path(tmp) / "train", model.cfg.image_size, params.train.pairs_per_step,
+        loader = make_loader(Path(tmp) / "train", model.cfg.image_size, params.train.batch_size,
                              workers=params.train.workers, seed=params.train.seed, rank=0, world_size=1,
                              inplane_p=params.train.augment_inplane_p, background_p=background_p,
                              canonical=model.cfg.canonical_inplane,

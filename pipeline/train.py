@@ -4,10 +4,6 @@
         --model models/sacpose.pt --checkpoint models/checkpoints/last.pt --live dvclive
     torchrun --nproc_per_node=N -m pipeline.train ...     # DistributedDataParallel
 
-With ``train.processes`` > 1 and no torchrun around it, the stage starts its own: ``torchrun
---standalone --nproc_per_node PROCESSES`` over the same paths and params (DDP over gloo on the CPU, one
-thread a process unless ``OMP_NUM_THREADS`` says otherwise), and returns the model rank 0 wrote.
-
 (dvc.yaml's command names every path.) Reads ``SHARDS/train`` (and ``val`` for per-epoch
 validation), writes ``MODEL`` (weights, resolved params, split digest: the same code, params
 and data give the same bytes), ``MODEL``'s ``.provenance.json`` sidecar (the git commit; not
@@ -18,21 +14,19 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import yaml
 
 from pipeline.cli import path_field, run_stage
 from pipeline.config import to_mapping
 from pipeline.files import write_atomic
 from pipeline.loader import augment_options, make_loader
 from pipeline.params import Params, section_digest
-from sacpose.checkpoint import load_model, save_model
+from sacpose.checkpoint import save_model
 from sacpose.model import SACPose
 from sacpose.training import distributed_context, load_checkpoint, seed_everything, train
 
@@ -91,10 +85,10 @@ TRAIN_EVAL_PAIRS = 256  # training pairs scored after every epoch, beside valida
 
 def make_train_eval_loader(split_dir: Path, params: Params):
     """A fixed, evenly spaced subset of the training pairs, without augmentation (as val is scored)."""
-    full = make_loader(split_dir, params.model.image_size, params.train.pairs_per_step, augment=False,
+    full = make_loader(split_dir, params.model.image_size, params.train.batch_size, augment=False,
                        canonical=params.model.canonical_inplane, rank=0, world_size=1).dataset
     subset = torch.utils.data.Subset(full, list(range(0, len(full), max(1, len(full) // TRAIN_EVAL_PAIRS))))
-    return torch.utils.data.DataLoader(subset, batch_size=params.train.pairs_per_step)
+    return torch.utils.data.DataLoader(subset, batch_size=params.train.batch_size)
 
 
 def build_model(params: Params) -> SACPose:
@@ -102,49 +96,14 @@ def build_model(params: Params) -> SACPose:
     return SACPose(params.model, params.loss)
 
 
-def torchrun_command(params_file: Path, paths: TrainPaths, processes: int) -> list[str]:
-    """The stage's own command under ``torchrun --standalone`` (one machine, a free port)."""
-    stage = [f"--{f.replace('_', '-')}={getattr(paths, f)}" for f in TrainPaths.__dataclass_fields__]
-    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}",
-            "-m", "pipeline.train", f"--params={params_file}", *stage]
-
-
-def run_processes(params: Params, paths: TrainPaths) -> SACPose:
-    """Train in ``train.processes`` DDP processes on this machine; the model rank 0 wrote.
-
-    The processes read the parent's params as resolved (a file beside the checkpoint, which is no
-    DVC output), so they train exactly what this call was given, whatever file it came from."""
-    n = params.train.processes
-    if params.train.device != "cpu" and torch.cuda.is_available() and n > torch.cuda.device_count():
-        raise ValueError(f"train.processes: {n} processes for {torch.cuda.device_count()} visible GPU(s); "
-                         "set train.processes to the GPU count (or train.device: cpu)")
-    params_file = paths.checkpoint.parent / "train_params.yaml"
-    params_file.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(params_file, yaml.safe_dump(to_mapping(params), sort_keys=False))
-    env = dict(os.environ)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    env.setdefault("OMP_NUM_THREADS", str(max(1, cores // n)))  # n processes share the cores, not oversubscribe
-    if sys.platform.startswith("linux"):  # one machine: gloo on the loopback, whatever the hostname resolves to
-        env.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    command = torchrun_command(params_file, paths, n)
-    log.info("train.processes %d: %s (OMP_NUM_THREADS=%s)", n, " ".join(command[1:]), env["OMP_NUM_THREADS"])
-    done = subprocess.run(command, env=env)
-    if done.returncode != 0:
-        raise RuntimeError(f"training in {n} processes failed (exit {done.returncode}); its log is above, "
-                           f"and a rerun resumes from {paths.checkpoint}")
-    return load_model(paths.model)[0]
-
-
 def run(params: Params, paths: TrainPaths) -> SACPose:
     cfg = params.train
-    if cfg.processes > 1 and "WORLD_SIZE" not in os.environ:
-        return run_processes(params, paths)
     rank, world = distributed_context()
     seed_everything(cfg.seed, cfg.deterministic)
     train_loader = make_loader(paths.shards / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
                                seed=cfg.seed, rank=rank, world_size=world,
                                **augment_options(cfg, params.model, params.model.points_grid if params.loss.geometry_weight > 0 else 0))
-    val_loader = make_loader(paths.shards / "val", params.model.image_size, cfg.pairs_per_step, workers=0, seed=cfg.seed,
+    val_loader = make_loader(paths.shards / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
                              rank=0, world_size=1, canonical=params.model.canonical_inplane) if (paths.shards / "val" / "manifest.json").is_file() else None
     train_eval_loader = make_train_eval_loader(paths.shards / "train", params)
     model = build_model(params)

@@ -51,7 +51,6 @@ loss:
 train:
   epochs: 400  # paper: Adam 2e-4, x0.1 every 200 epochs, batch 80
   batch_size: 80
-  processes: 1  # one GPU; torchrun --nproc_per_node G for G GPUs (80 pairs a GPU)
   optimizer: adam
   lr: 0.0002
   weight_decay: 0.0

@@ -215,11 +215,7 @@ class TrainConfig:
 
     seed: int = field(default=0, metadata={"min": 0})
     epochs: int = field(default=3, metadata={"min": 1, "max": 100_000})
-    batch_size: int = field(default=8, metadata={"min": 1, "help": "pairs per step per process"})
-    # CPU: one single-threaded process per core beats one process of as many threads for a model this
-    # small (its matrices are too small to split well); the step's pairs are the same either way
-    processes: int = field(default=2, metadata={
-        "min": 1, "max": 256, "help": "training processes on this machine (DDP, torchrun --standalone); 1 = this process"})
+    batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=1e-3, metadata={"min": 0.0, "max": 1.0})
     weight_decay: float = field(default=0.05, metadata={"min": 0.0, "max": 10.0})
@@ -254,9 +250,3 @@ class TrainConfig:
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
     log_every_steps: int = field(default=10, metadata={"min": 1})
     max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})
-
-    @property
-    def pairs_per_step(self) -> int:
-        """The pairs of one optimisation step over the ``processes`` of this machine: what one process
-        batches to train or score the same model alone (probes, benches, evaluation)."""
-        return self.batch_size * self.processes

@@ -65,29 +65,6 @@ def distributed_context() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
-def mean_over_ranks(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Each scalar averaged over the ranks (one all-reduce): what the whole step's pairs give, as
-    one process logs it, not rank 0's share."""
-    names = list(values)
-    stacked = torch.stack([values[n].detach().float().reshape(()) for n in names])
-    dist.all_reduce(stacked)
-    return dict(zip(names, stacked / dist.get_world_size()))
-
-
-@contextlib.contextmanager
-def local_ranks_threads(device: torch.device):
-    """Rank 0 alone at work on the CPU (scoring while the other ranks wait in a barrier, which costs
-    no CPU): its torch threads times the ranks of this machine for the duration."""
-    local = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    threads = torch.get_num_threads()
-    if device.type == "cpu" and local > 1:
-        torch.set_num_threads(threads * local)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-
-
 def weights_digest(model: torch.nn.Module) -> str:
     """sha256 of every parameter and buffer, by name: equal digests mean bit-identical weights."""
     digest = hashlib.sha256()
@@ -341,8 +318,6 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             step += 1
             seen += len(batch["dR"])
             bar.update(1)
-            if step % cfg.log_every_steps == 0 and world > 1:
-                losses = mean_over_ranks(losses)  # every rank takes part; rank 0 logs the step's mean
             if live is not None and step % cfg.log_every_steps == 0:
                 elapsed = time.perf_counter() - tick
                 for name, value in losses.items():
@@ -358,8 +333,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             if loader is None or rank != 0:
                 continue
             # the pair as given: the curve tracks learning; evaluate scores the model's test-time views
-            with local_ranks_threads(device):
-                scores = summarise_errors(rotation_errors(scored, loader, device, views="given")["error_deg"])
+            scores = summarise_errors(rotation_errors(scored, loader, device, views="given")["error_deg"])
             if live is not None:
                 for key in ("mae_deg", "acc15", "acc30"):
                     if scores[key] is not None:

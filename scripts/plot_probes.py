@@ -30,14 +30,14 @@ def main() -> int:
     parser.add_argument("--x", choices=("step", "pairs"), default="step")
     args = parser.parse_args()
     from pipeline.params import load_params
-    default_batch = load_params(Path(__file__).resolve().parents[1] / "params.yaml").train.pairs_per_step
+    default_batch = load_params(Path(__file__).resolve().parents[1] / "params.yaml").train.batch_size
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), dpi=110, sharey=True)
     for path in args.probes:
         probe = json.loads(path.read_text())
         rows = [r for r in probe["curve"] if r["step"] > 0]
-        batch = probe.get("pairs_per_step", default_batch)
-        for item in probe.get("overrides", []) if "pairs_per_step" not in probe else []:
-            if item.startswith("train.batch_size="):  # probes before train.processes: one process
+        batch = default_batch
+        for item in probe.get("overrides", []):
+            if item.startswith("train.batch_size="):
                 batch = int(item.split("=", 1)[1])
         scale = batch if args.x == "pairs" else 1
         for ax, split in zip(axes, ("train", "val", "test")):

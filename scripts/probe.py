@@ -6,8 +6,7 @@ Every ``--eval-every`` steps it scores a fixed subset of the training pairs (no 
 the model in eval mode), the validation pairs (seen categories, other objects) and the test
 pairs (unseen categories): mean angular error and Acc@30. Writes ``probes/<name>.json``; the
 runs behind ``docs/probes.md`` come from here. Same data, seed and schedule for every probe,
-so curves over the same steps compare like for like. One process trains each step's
-``train.batch_size x train.processes`` pairs (``TrainConfig.pairs_per_step``): the stage's step.
+so curves over the same steps compare like for like.
 """
 from __future__ import annotations
 
@@ -68,10 +67,10 @@ def main() -> int:
     cfg, mcfg = params.train, params.model
     seed_everything(cfg.seed, cfg.deterministic)
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0
-    train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.pairs_per_step, seed=cfg.seed,
+    train_loader = make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed,
                                **augment_options(cfg, mcfg, points_grid))
     subset = torch.utils.data.Subset(
-        make_loader(args.shards / "train", mcfg.image_size, cfg.pairs_per_step, seed=cfg.seed, augment=False,
+        make_loader(args.shards / "train", mcfg.image_size, cfg.batch_size, seed=cfg.seed, augment=False,
                     canonical=mcfg.canonical_inplane).dataset,
         list(range(0, len(train_loader.dataset), max(1, len(train_loader.dataset) // args.train_subset))))
     fixed = {"train": torch.utils.data.DataLoader(subset, batch_size=64),
@@ -122,8 +121,7 @@ def main() -> int:
         save_model(args.save, model if ema is None else ema.module, to_mapping(params), probe=args.name)
     out = Path("probes") / f"{args.name}.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps,
-                                "pairs_per_step": cfg.pairs_per_step, "curve": curve}, indent=1))
+    out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps, "curve": curve}, indent=1))
     print(json.dumps(curve[-1]))
     return 0
 

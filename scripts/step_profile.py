@@ -44,7 +44,7 @@ def main() -> int:
     cfg, mcfg = params.train, params.model
     seed_everything(cfg.seed, cfg.deterministic)
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0
-    loader = make_loader(args.train_dir, mcfg.image_size, cfg.pairs_per_step, seed=cfg.seed,
+    loader = make_loader(args.train_dir, mcfg.image_size, cfg.batch_size, seed=cfg.seed,
                          **augment_options(cfg, mcfg, points_grid))
     model = SACPose(mcfg, params.loss).train()
     net = LossModule(model)
