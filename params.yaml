@@ -106,6 +106,8 @@ model:
   keypoint_encoder: true  # add an MLP embedding of keypoint (u, v) to its feature before correspondence (SuperGlue)
   pe_freqs: 6  # sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP
   test_time_views: mirror_swap  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored, unmirrored): the chordal mean of the answers; 1.1 deg better on unseen categories than given (docs/probes.md)
+  triangulate_iters: 2  # inference (points=match): rounds of re-estimating both sides' depths (z) from dR by two-view triangulation, then dR again; 0 = the wSVD alone. 2: 1.2 deg better on validation on the same trained model (docs/probes.md)
+  triangulate_prior: 0.1  # weight of the monocular depths against the triangulation
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
@@ -121,6 +123,7 @@ loss:
   match_radius: 0.15  # world units within which a moved query surface point matches a reference keypoint
   match_sigma: 0.0  # > 0: L_match targets a Gaussian of this sigma (world units) over the reference keypoints near the true point, not the nearest alone
   matchability_weight: 0.0  # points=match: > 0 trains the confidence by BCE towards the probability of the true match (0 where none is) instead of alpha log c
+  both_directions: true  # training: each image of a pair acts as query, the loss over both directions; false: the query alone (about 0.7x a step)
 
 train:
   seed: 0

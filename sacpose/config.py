@@ -111,6 +111,12 @@ class ModelConfig:
         "mirror_swap", help="inference: the pair as given | also the reference as query, inverted (one pass in both "
                       "directions, 1.1x) | also both mirrored left-right, unmirrored by F dR F (2.2x): the chordal "
                       "mean of the answers")
+    triangulate_iters: int = _f(
+        2, 0, 10, "model.points=match, inference: rounds of re-estimating both sides' depths (z) from dR by two-view "
+                  "triangulation (sacpose.geometry.triangulate_depths) and solving dR again; 0 = the wSVD alone; "
+                  "ignored by other pose heads")
+    triangulate_prior: float = _f(0.1, 1e-6, 1e3, "weight of the monocular depths against the triangulation "
+                                                  "(model.triangulate_iters)")
 
     def __post_init__(self):
         if self.image_size % self.patch_size:
@@ -187,6 +193,8 @@ class LossConfig:
     matchability_weight: float = _f(
         0.0, 0.0, 1e3, "model.points=match: > 0 trains the confidence by BCE towards the probability its soft match "
                        "gives the true reference cell (0 where none is true) instead of by alpha log c")
+    both_directions: bool = _f(True, help="training: each image of a pair acts as query (the loss over both directions); "
+                                          "false: the query image only, about 0.7x a step on 2 CPU cores")
 
 
 # Named presets: the fields each one changes from ModelConfig's defaults. The defaults are

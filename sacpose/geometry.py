@@ -232,6 +232,34 @@ def weighted_svd_rotation(x_src: torch.Tensor, x_dst: torch.Tensor,
         return _OrthogonalFactor.apply(H, eps).to(x_src.dtype)
 
 
+def triangulate_depths(x_src: torch.Tensor, x_dst: torch.Tensor, weights: torch.Tensor, R: torch.Tensor,
+                       prior: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both point sets' depths (z) re-estimated from a rotation: (x_src, x_dst) with new z, (..., N, 3) each.
+
+    Monocular points place x and y well (the pixel fixes them) and z poorly. Given R (..., 3, 3) and
+    the translation between the weighted centroids (t = c_dst - R c_src), each pair's z_src, z_dst
+    minimise ||R x_src + t - x_dst||^2 + prior ((z_src - z_src0)^2 + (z_dst - z_dst0)^2) with x, y
+    fixed: a 2x2 linear solve per pair (two-view triangulation with the monocular depths as a prior;
+    ``prior`` > 0 keeps it defined where R turns about the optical axis and z does not enter).
+    """
+    _check_tail(x_src, (3,), "triangulate_depths", "x_src")
+    if prior <= 0:
+        raise ValueError(f"triangulate_depths: prior must be > 0, got {prior}")
+    share = (weights / weights.sum(dim=-1, keepdim=True).clamp_min(1e-12))[..., None]  # (..., N, 1)
+    t = (share * x_dst).sum(-2, keepdim=True) - (share * x_src).sum(-2, keepdim=True) @ R.mT  # (..., 1, 3)
+    a = R[..., None, :, 2]  # (..., 1, 3) what z_src adds to R x_src
+    flat_src, flat_dst = x_src.clone(), x_dst.clone()
+    flat_src[..., 2], flat_dst[..., 2] = 0.0, 0.0
+    c = flat_src @ R.mT + t - flat_dst  # (..., N, 3) the residual at z = 0; z_dst enters as -e3
+    a11, a12, a22 = (a * a).sum(-1) + prior, -a[..., 2], 1.0 + prior  # normal equations (..., 1)
+    b1 = prior * x_src[..., 2] - (a * c).sum(-1)  # (..., N)
+    b2 = prior * x_dst[..., 2] + c[..., 2]
+    det = a11 * a22 - a12 * a12  # >= prior (1 + prior) > 0
+    z_src, z_dst = (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+    return (torch.cat([x_src[..., :2], z_src[..., None]], -1),
+            torch.cat([x_dst[..., :2], z_dst[..., None]], -1))
+
+
 def chordal_mean(rotations: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
     """(K, ..., 3, 3) rotations -> (..., 3, 3) their chordal L2 mean: the rotation nearest (Frobenius)
     to sum_k w_k R_k, i.e. U diag(1, 1, det(U V^T)) V^T of its SVD (Hartley et al., rotation averaging).
@@ -249,5 +277,5 @@ def chordal_mean(rotations: torch.Tensor, weights: Optional[torch.Tensor] = None
 __all__ = [
     "angular_error_deg", "chordal_mean", "axis_angle_to_matrix", "matrix_to_axis_angle", "matrix_to_quaternion",
     "matrix_to_rotation_6d", "mirror_points", "mirror_rotation", "quaternion_to_matrix", "random_rotations", "rot_z",
-    "rotation_6d_to_matrix", "skew", "weighted_svd_rotation",
+    "rotation_6d_to_matrix", "skew", "triangulate_depths", "weighted_svd_rotation",
 ]

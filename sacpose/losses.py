@@ -163,10 +163,11 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
                dR_gt: torch.Tensor, cfg: LossConfig, perceptual: Optional[nn.Module] = None,
                surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
                sub_surface: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> dict[str, torch.Tensor]:
-    """Every loss term of a symmetric forward.
+    """Every loss term of a training forward.
 
     out: SACPose outputs with image-side tensors stacked (2B, ...) [query; ref] and direction-wise
-    tensors stacked (2B, ...) [query-as-query; ref-as-query]; images (2B, 3, S, S), masks
+    tensors stacked (D, ...): D = 2B [query-as-query; ref-as-query] for a symmetric forward, D = B
+    [query-as-query] for the query alone (``loss.both_directions`` false); images (2B, 3, S, S), masks
     (2B, 1, S, S), dR_gt (2B, 3, 3) = [R_ref R_q^T; R_q R_ref^T]; surface = (per-patch surface points
     (2B, N, 3), weights (2B, N)) of [query; ref] for L_geo (None: no L_geo); sub_surface the same on
     the sub-cells of model.refine_grid, for their L_geo and L_match ("refine_geo", "refine_match").
@@ -174,6 +175,8 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     query-as-query direction).
     """
     B = images.shape[0] // 2
+    D = out["dR"].shape[0]  # directions solved: 2B, or B (the query alone)
+    dR_gt = dR_gt[:D]
     zero = images.new_zeros(())
     rec = zero
     if "recon" in out:
@@ -191,11 +194,13 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     geo = match = matchability = zero
     if surface is not None and cfg.geometry_weight > 0:
         heatmap = out.get("heatmap")
-        target = keypoint_targets(surface[0], heatmap)  # (2B, K, 3)
+        target = keypoint_targets(surface[0], heatmap)  # (2B, K, 3) image side [q; r]
         weight = keypoint_targets(surface[1], heatmap)  # (2B, K)
+        # each direction's partner image: [r; q]; then the first D, as the directions
+        partner, partner_weight = target.roll(B, dims=0)[:D], weight.roll(B, dims=0)[:D]
+        target, weight = target[:D], weight[:D]  # (D, K, 3), (D, K)
         geo = geometry_loss(out["points_query"], out["points_ref"], target, weight, dR_gt)
-        if "match_logits" in out and cfg.match_weight > 0:  # image side [q; r] -> the partner of each direction
-            partner, partner_weight = target.roll(B, dims=0), weight.roll(B, dims=0)
+        if "match_logits" in out and cfg.match_weight > 0:
             targets = match_targets(target, weight, partner, partner_weight, dR_gt, cfg.match_radius)
             if "match_log_assign" in out:  # the reference cells no query cell sees belong in the dustbin too
                 seen_by = match_targets(partner, partner_weight, target, weight, dR_gt.mT, cfg.match_radius)
@@ -209,10 +214,12 @@ def total_loss(out: dict[str, torch.Tensor], images: torch.Tensor, masks: torch.
     refine_geo = refine_match = zero
     if sub_surface is not None and cfg.geometry_weight > 0 and "refine_logits" in out:
         target, weight = sub_surface  # (2B, M', 3), (2B, M')
+        partner, partner_weight = target.roll(B, dims=0)[:D], weight.roll(B, dims=0)[:D]
+        target, weight = target[:D], weight[:D]  # (D, M', 3), (D, M')
         refine_geo = geometry_loss(out["refine_points_query"], out["refine_points_ref"], target, weight, dR_gt)
         if cfg.match_weight > 0:
-            sub_targets = match_targets(target, weight, target.roll(B, dims=0), weight.roll(B, dims=0), dR_gt,
-                                        cfg.match_radius)  # (2B, M') the true reference sub-cell
+            sub_targets = match_targets(target, weight, partner, partner_weight, dR_gt,
+                                        cfg.match_radius)  # (D, M') the true reference sub-cell
             refine_match = match_loss(out["refine_logits"], window_targets(sub_targets, out["refine_window"]))
     loss = (cfg.rec_weight * rec + cfg.mask_weight * mask + cfg.rot_weight * rot + cfg.pts_weight * pts
             + cfg.geometry_weight * (geo + refine_geo) + cfg.match_weight * (match + refine_match)

@@ -146,7 +146,8 @@ class SACPose(nn.Module):
         return self.estimate(query_img, ref_img)["dR"]
 
     def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Symmetric training step: both images act as query. Returns "loss" and logged terms.
+        """Training step: both images act as query (``loss.both_directions``; else the query only).
+        Returns "loss" and logged terms.
 
         batch: query, ref (B, 3, S, S) in [0, 1] or uint8; query_mask, ref_mask (B, 1, S, S) in {0, 1};
         dR (B, 3, 3) = R_ref @ R_query^T; optional query_points, ref_points (B, N, 3) and their
@@ -154,7 +155,7 @@ class SACPose(nn.Module):
         """
         images = image_to_float(torch.cat([batch["query"], batch["ref"]], dim=0))  # (2B, 3, S, S)
         B = batch["query"].shape[0]
-        out = self(images[:B], images[B:], symmetric=True)
+        out = self(images[:B], images[B:], symmetric=self.loss_cfg.both_directions)
         masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
         surface = sub_surface = None

@@ -216,6 +216,44 @@ def test_centred_wsvd_recovers_a_rotation_whatever_the_shift_between_the_two_poi
     assert G.angular_error_deg(G.weighted_svd_rotation(x, y, w), R.double()).min() > 1.0  # the shift biases the plain fit
 
 
+def _two_views_with_wrong_depths(seed: int, n: int = 4, m: int = 40):
+    """Points seen by two cameras turned by R (shifted by t), and the same with every z replaced by noise."""
+    g = torch.Generator().manual_seed(seed)
+    R = G.random_rotations(n, g).double()
+    x = torch.randn(n, m, 3, generator=g, dtype=torch.float64)
+    y = x @ R.mT + torch.randn(n, 1, 3, generator=g, dtype=torch.float64)
+    w = torch.rand(n, m, generator=g, dtype=torch.float64) + 0.1
+    noisy_x, noisy_y = x.clone(), y.clone()
+    noisy_x[..., 2] = torch.randn(n, m, generator=g, dtype=torch.float64)
+    noisy_y[..., 2] = torch.randn(n, m, generator=g, dtype=torch.float64)
+    return R, x, y, w, noisy_x, noisy_y
+
+
+def test_triangulated_depths_from_the_true_rotation_are_the_true_depths_and_give_it_back():
+    R, x, y, w, noisy_x, noisy_y = _two_views_with_wrong_depths(5)
+    assert G.angular_error_deg(G.weighted_svd_rotation(noisy_x, noisy_y, w, centre=True), R).min() > 5.0
+    # the translation comes from the noisy centroids, so one round leaves a shift in z; rounds converge
+    src, dst = noisy_x, noisy_y
+    for _ in range(30):
+        src, dst = G.triangulate_depths(src, dst, w, R, prior=1e-9)
+    assert torch.allclose(dst - dst.mean(-2, keepdim=True), (src @ R.mT) - (src @ R.mT).mean(-2, keepdim=True),
+                          atol=1e-6)
+    assert torch.allclose(src[..., 2] - src[..., 2].mean(-1, keepdim=True), x[..., 2] - x[..., 2].mean(-1, keepdim=True),
+                          atol=1e-5)
+    assert torch.allclose(G.weighted_svd_rotation(src, dst, w, centre=True), R, atol=1e-5)
+
+
+def test_triangulation_leaves_consistent_depths_alone_and_a_strong_prior_keeps_the_monocular_ones():
+    R, x, y, w, noisy_x, noisy_y = _two_views_with_wrong_depths(6)
+    src, dst = G.triangulate_depths(x, y, w, R, prior=0.1)
+    assert torch.allclose(src, x, atol=1e-9) and torch.allclose(dst, y, atol=1e-9)  # a fixed point
+    src, dst = G.triangulate_depths(noisy_x, noisy_y, w, R, prior=1e6)
+    assert torch.allclose(src, noisy_x, atol=1e-4) and torch.allclose(dst, noisy_y, atol=1e-4)
+    assert torch.equal(src[..., :2], noisy_x[..., :2]) and torch.equal(dst[..., :2], noisy_y[..., :2])
+    with pytest.raises(ValueError, match="prior"):
+        G.triangulate_depths(x, y, w, R, prior=0.0)
+
+
 # ----------------------------------------------------------------------------- rotation averaging
 
 def test_chordal_mean_of_one_rotation_and_of_symmetric_perturbations_is_that_rotation():

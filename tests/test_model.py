@@ -13,7 +13,7 @@ from sacpose.backbone import ViTBackbone
 from sacpose.correspondence import positional_encoding
 from sacpose.heads import lift_to_query_frame
 from sacpose.keypoints import LearnedKeypoints
-from sacpose.losses import geometry_loss, points_loss
+from sacpose.losses import geometry_loss, points_loss, total_loss
 from sacpose.perceptual import VGG19_LAYOUT, _conv_indices
 from tests.tiny import TINY_LOSS, TINY_MODEL
 
@@ -332,6 +332,51 @@ def test_match_grid_solves_on_the_stem_cells_and_trains_every_parameter():
     out = model(b["query"], b["ref"], reconstruct=False)
     assert out["points_query"].shape == out["points_ref_own"].shape == (2, 64, 3)
     assert out["match_logits"].shape == (2, 64, 64) and is_rotation(out["dR"])
+
+
+@pytest.mark.parametrize("learned", [False, True])
+def test_query_alone_training_scores_only_the_given_direction(learned):
+    """loss.both_directions false: the loss is that of the query acting as query alone, so its rotation,
+    geometry and match terms are the symmetric forward's first direction, scored alone; every parameter trains."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="learned" if learned else "dense",
+                  match_grid=0 if learned else 8, fine_depth=0 if learned else 1)  # cells carry grid tokens only
+    both = LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0)
+    model = SACPose(cfg, replace(both, both_directions=False))
+    batch = surface_batch(3, cfg.image_size, cfg.points_grid)
+    alone = model.compute_losses(batch)
+    alone["loss"].backward()
+    assert params_without_grad(model) == []
+    model.zero_grad()
+    symmetric = SACPose(cfg, both)
+    symmetric.load_state_dict(model.state_dict())
+    out = symmetric(batch["query"], batch["ref"], symmetric=True)
+    first = {k: (v[:3] if k in ("dR", "points_query", "points_ref", "confidence", "match_logits", "match_log_prob")
+                 else v) for k, v in out.items()}
+    images = torch.cat([batch["query"], batch["ref"]])
+    masks = torch.cat([batch["query_mask"], batch["ref_mask"]])
+    surface = (torch.cat([batch["query_points"], batch["ref_points"]]),
+               torch.cat([batch["query_points_weight"], batch["ref_points_weight"]]))
+    expected = total_loss(first, images, masks, torch.cat([batch["dR"], batch["dR"].mT]), both, None, surface)
+    for term in ("rot", "pts", "geo", "match", "mask"):
+        assert torch.allclose(alone[term], expected[term], atol=1e-5), term
+    both_ways = symmetric.compute_losses(batch)
+    assert not torch.allclose(both_ways["rot"], alone["rot"])  # the reverse direction counts there
+
+
+def test_triangulation_changes_only_the_inference_pose():
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=0)
+    plain = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    tri = SACPose(replace(cfg, triangulate_iters=2, triangulate_prior=0.1), plain.loss_cfg)
+    tri.load_state_dict(plain.state_dict())
+    b = surface_batch(2, cfg.image_size, cfg.points_grid)
+    assert torch.equal(plain.compute_losses(b)["loss"], tri.compute_losses(b)["loss"])  # training solves as before
+    plain.eval(), tri.eval()
+    with torch.no_grad():
+        given, triangulated = plain(b["query"], b["ref"]), tri(b["query"], b["ref"])
+    assert torch.equal(given["points_query"], triangulated["points_query"])
+    assert is_rotation(triangulated["dR"]) and not torch.allclose(given["dR"], triangulated["dR"], atol=1e-4)
 
 
 @pytest.mark.parametrize("cross_rope", [True, False])
