@@ -57,6 +57,9 @@ model:
   points: match
   match_grid: 8
   fine_depth: 2
+  refine_grid: 0
+  refine_dim: 64
+  refine_window: 4
   cross_rope: true
   cell_position: true
   match_tau: 0.05
@@ -65,3 +68,5 @@ model:
   match_context: false
   pe_freqs: 6
   test_time_views: mirror_swap
+  triangulate_iters: 2
+  triangulate_prior: 0.1

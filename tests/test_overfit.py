@@ -107,6 +107,11 @@ def overfit(batch, max_steps: int = MAX_STEPS, **model_overrides) -> tuple[SACPo
     """Train params.yaml's model (with overrides) on `batch`; stop early below STOP_DEG. Returns the model and the curve."""
     torch.manual_seed(0)
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    # Scored with the solver training uses (no test-time triangulation): this tests fitting. The
+    # triangulation trusts x and y over z, as a trained model's errors warrant (0.03 against 0.12 on
+    # validation); 8 memorised pairs' points err alike on every axis, and it turns their 2.4 deg into
+    # 15.7 (docs/probes.md, sixteenth stop).
+    model_overrides = {"triangulate_iters": 0, **model_overrides}
     model = SACPose(dataclasses.replace(params.model, **model_overrides), params.loss)
     # 3e-4, not params.yaml's 1e-3 (which the 16-pair, augmented CPU run prefers: docs/probes.md):
     # on 8 fixed pairs 1e-3 throws learned keypoints about (their soft-argmax positions move with
