@@ -152,6 +152,7 @@ train:
   deterministic: true  # deterministic torch algorithms
   log_every_steps: 10
   max_steps: 0  # stop after this many steps; 0 = all epochs
+  val_pairs_per_epoch: 1024  # validation pairs (evenly spaced) behind the per-epoch curve; 0 = all (20 s an epoch for the 4248 on 2 cores); evaluate scores all
 
 evaluate:
   seed: 0  # RANSAC seed of the SIFT baseline

@@ -83,12 +83,19 @@ def fingerprint(params: Params, shards: Path) -> str:
 TRAIN_EVAL_PAIRS = 256  # training pairs scored after every epoch, beside validation
 
 
-def make_train_eval_loader(split_dir: Path, params: Params):
-    """A fixed, evenly spaced subset of the training pairs, without augmentation (as val is scored)."""
+def evenly_spaced(count: int, pairs: int) -> list[int]:
+    """``pairs`` indices spread evenly over ``range(count)`` (all of them when pairs is 0 or >= count)."""
+    if pairs <= 0 or pairs >= count:
+        return list(range(count))
+    return [i * count // pairs for i in range(pairs)]
+
+
+def make_scoring_loader(split_dir: Path, params: Params, pairs: int):
+    """A fixed, evenly spaced subset of a split's pairs, without augmentation, for the per-epoch curves."""
     full = make_loader(split_dir, params.model.image_size, params.train.batch_size, augment=False,
                        canonical=params.model.canonical_inplane, rank=0, world_size=1).dataset
-    subset = torch.utils.data.Subset(full, list(range(0, len(full), max(1, len(full) // TRAIN_EVAL_PAIRS))))
-    return torch.utils.data.DataLoader(subset, batch_size=params.train.batch_size)
+    return torch.utils.data.DataLoader(torch.utils.data.Subset(full, evenly_spaced(len(full), pairs)),
+                                       batch_size=params.train.batch_size)
 
 
 def build_model(params: Params) -> SACPose:
@@ -103,9 +110,10 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
     train_loader = make_loader(paths.shards / "train", params.model.image_size, cfg.batch_size, workers=cfg.workers,
                                seed=cfg.seed, rank=rank, world_size=world,
                                **augment_options(cfg, params.model, params.model.points_grid if params.loss.geometry_weight > 0 else 0))
-    val_loader = make_loader(paths.shards / "val", params.model.image_size, cfg.batch_size, workers=0, seed=cfg.seed,
-                             rank=0, world_size=1, canonical=params.model.canonical_inplane) if (paths.shards / "val" / "manifest.json").is_file() else None
-    train_eval_loader = make_train_eval_loader(paths.shards / "train", params)
+    # validation's curve on a fixed subset (train.val_pairs_per_epoch): 20 s an epoch for all 4248 pairs on 2 cores
+    val_loader = make_scoring_loader(paths.shards / "val", params, cfg.val_pairs_per_epoch) \
+        if (paths.shards / "val" / "manifest.json").is_file() else None
+    train_eval_loader = make_scoring_loader(paths.shards / "train", params, TRAIN_EVAL_PAIRS)
     model = build_model(params)
     log.info("model: %.2fM parameters, %d train pairs, %d steps per epoch on %d process(es)",
              sum(p.numel() for p in model.parameters()) / 1e6, len(train_loader.dataset), len(train_loader), world)

@@ -258,3 +258,4 @@ class TrainConfig:
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
     log_every_steps: int = field(default=10, metadata={"min": 1})
     max_steps: int = field(default=0, metadata={"min": 0, "help": "stop after this many steps; 0 = all epochs"})
+    val_pairs_per_epoch: int = field(default=1024, metadata={"min": 0, "help": "validation pairs scored after every epoch (evenly spaced); 0 = all; evaluate scores all"})

@@ -226,3 +226,12 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tmp_path):
     assert any(not torch.equal(a[k], initial[k]) for k in a), "training changed nothing"
     for name in a:
         assert torch.equal(a[name], b[name]), name
+
+
+def test_per_epoch_scoring_subset_is_evenly_spaced_and_capped():
+    from pipeline.train import evenly_spaced
+    picked = evenly_spaced(4248, 1024)  # the default's validation pairs, train.val_pairs_per_epoch
+    gaps = [b - a for a, b in zip(picked, picked[1:])]
+    assert len(picked) == 1024 and picked[0] == 0 and min(gaps) >= 4 and max(gaps) <= 5
+    assert picked[-1] >= 4248 - 5  # the whole split is spanned, not its first objects
+    assert evenly_spaced(10, 0) == list(range(10)) and evenly_spaced(10, 25) == list(range(10))
