@@ -108,6 +108,7 @@ model:
   test_time_views: mirror_swap  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored, unmirrored): the chordal mean of the answers; 1.1 deg better on unseen categories than given (docs/probes.md)
   triangulate_iters: 2  # inference (points=match): rounds of re-estimating both sides' depths (z) from dR by two-view triangulation, then dR again; 0 = the wSVD alone. 2: 1.2 deg better on validation on the same trained model (docs/probes.md)
   triangulate_prior: 0.1  # weight of the monocular depths against the triangulation
+  triangulate_train: false  # training too: L_rot on the triangulated dR (the solver inference uses)
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)

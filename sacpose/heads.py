@@ -115,6 +115,7 @@ class MatchingHead(nn.Module):
         self.pe_freqs, self.confidence, self.tau = cfg.pe_freqs, cfg.confidence, cfg.match_tau
         self.svd_floor, self.svd_centre = cfg.svd_gradient_floor, cfg.svd_centre
         self.triangulate_iters, self.triangulate_prior = cfg.triangulate_iters, cfg.triangulate_prior
+        self.triangulate_train = cfg.triangulate_train
         self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
         self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
         self.sinkhorn_iters = cfg.sinkhorn_iters if cfg.matcher == "sinkhorn" else 0
@@ -163,7 +164,7 @@ class MatchingHead(nn.Module):
                 out["confidence_logits"] = self.conf(torch.cat([feats, peak], dim=-1))[..., 0]  # (B, K)
                 conf = torch.sigmoid(out["confidence_logits"])
         dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (B, 3, 3)
-        if self.triangulate_iters and not self.training:  # inference: the depths the pose implies, then the pose again
+        if self.triangulate_iters and (self.triangulate_train or not self.training):  # the depths the pose implies, then the pose again
             for _ in range(self.triangulate_iters):
                 src, dst = triangulate_depths(x_q, x_r, conf, dR, self.triangulate_prior)  # (B, K, 3) each
                 dR = weighted_svd_rotation(src, dst, conf, eps=self.svd_floor, centre=self.svd_centre)

@@ -379,6 +379,27 @@ def test_triangulation_changes_only_the_inference_pose():
     assert is_rotation(triangulated["dR"]) and not torch.allclose(given["dR"], triangulated["dR"], atol=1e-4)
 
 
+def test_triangulate_train_solves_the_training_pose_as_inference_does():
+    """model.triangulate_train: the training forward returns the triangulated dR (the one inference
+    returns), so L_rot reaches the monocular depths through the triangulation, with finite gradients."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=2)
+    plain = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
+    trained = SACPose(replace(cfg, triangulate_train=True), plain.loss_cfg)
+    trained.load_state_dict(plain.state_dict())
+    b = surface_batch(2, cfg.image_size, cfg.points_grid)
+    plain_out, trained_out = plain(b["query"], b["ref"]), trained(b["query"], b["ref"])  # both in training mode
+    assert not torch.allclose(plain_out["dR"], trained_out["dR"], atol=1e-4)
+    with torch.no_grad():
+        inference = trained.eval()(b["query"], b["ref"])["dR"]
+    assert torch.allclose(trained_out["dR"], inference, atol=1e-5)
+    trained.train()
+    loss = trained.compute_losses(b)["loss"]
+    loss.backward()
+    mono = trained.pose_head.mono.fc1.weight.grad
+    assert torch.isfinite(loss) and mono is not None and torch.isfinite(mono).all() and mono.abs().sum() > 0
+
+
 @pytest.mark.parametrize("cross_rope", [True, False])
 def test_cross_rope_off_makes_cross_attention_blind_to_the_other_images_positions(cross_rope):
     """model.cross_rope=False: moving the reference's positions changes nothing a query token gets
