@@ -17,7 +17,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
 
 render:
   backend: pyrender  # pyrender | blender | views_release (import Zero123 renders listed by the mesh index)
-  image_size: 256  # square image side, px
+  image_size: 128  # square image side, px; 128 renders the split 2.5x faster than 256 (120 against 298 s) for the 64 px model input, and packs in half the time (docs/probes.md, seventeenth stop)
   views_per_object: 12
   radius_range: [1.5, 2.2]
   hfov_deg: 49.1
@@ -57,7 +57,7 @@ pack:
   seed: 0
   max_pair_angle_deg: 90.0
   min_mask_px: 25
-  train_pairs_per_object: 14  # 2709 training objects x 14 = 2371 steps an epoch, 7113 in 3 epochs: the 30-minute budget of make repro (24 pairs instead of 12 were level: docs/probes.md)
+  train_pairs_per_object: 12  # 2709 training objects x 12 = 2032 steps an epoch, 6096 in 3 epochs: the 30-minute budget of make repro on 2 cores with model.triangulate_train (13 pairs without it: 29 min 15 s in the seventeenth stop; 24 pairs instead of 12 were level: docs/probes.md)
   eval_pairs_per_object: 12
   shard_mb: 64.0
   image_codec: lz4  # view crops: lz4 (raw RGBA in an LZ4 frame; decodes 9x faster than PNG, 1.6x its size) | png
@@ -108,7 +108,7 @@ model:
   test_time_views: mirror_swap  # inference: given | swap (also the reference as query, inverted) | mirror_swap (and both mirrored, unmirrored): the chordal mean of the answers; 1.1 deg better on unseen categories than given (docs/probes.md)
   triangulate_iters: 2  # inference (points=match): rounds of re-estimating both sides' depths (z) from dR by two-view triangulation, then dR again; 0 = the wSVD alone. 2: 1.2 deg better on validation on the same trained model (docs/probes.md)
   triangulate_prior: 0.1  # weight of the monocular depths against the triangulation
-  triangulate_train: false  # training too: L_rot on the triangulated dR (the solver inference uses)
+  triangulate_train: true  # training too: L_rot on the triangulated dR (the solver inference uses); at equal steps test Acc@15 +1.9 points, 1.03x a step (docs/probes.md, seventeenth stop)
 
 loss:
   pts_weight: 1.0  # weight of L_pts (3D keypoint loss)
@@ -128,7 +128,7 @@ loss:
 
 train:
   seed: 0
-  epochs: 3  # 7113 steps of 16 pairs (the 37926 pairs of an epoch are distinct): 7140 steps instead of 6120 were 0.9 deg better on unseen categories (docs/probes.md); make repro takes about 29 min on a 2-core machine (29.0 in the tenth stop, 28.7 to 32.1 before its savings: README, "Time")
+  epochs: 3  # 6096 steps of 16 pairs (the 32508 pairs of an epoch are distinct); steps are what the model is short of (4572 steps: 3.2 deg and 2.4 points of Acc@15 behind, docs/probes.md, seventeenth stop); make repro takes about 29 min on a 2-core machine (README, "Time")
   batch_size: 16  # pairs per step per process
   optimizer: adamw
   lr: 0.001  # 3.2 deg better than 3e-4 on unseen categories at 3000 steps; 2e-3 is worse (docs/probes.md)

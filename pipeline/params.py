@@ -77,7 +77,7 @@ class PackConfig:
     seed: int = field(default=0, metadata={"min": 0})
     max_pair_angle_deg: float = field(default=90.0, metadata={"min": 1.0, "max": 180.0})
     min_mask_px: int = field(default=25, metadata={"min": 0})
-    train_pairs_per_object: int = field(default=14, metadata={"min": 1})
+    train_pairs_per_object: int = field(default=12, metadata={"min": 1})
     eval_pairs_per_object: int = field(default=12, metadata={"min": 1})
     # Target size of one views shard; whole objects per shard. Max 1024: Arrow binary offsets are int32.
     shard_mb: float = field(default=64.0, metadata={"min": 0.01, "max": 1024.0})

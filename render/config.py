@@ -47,7 +47,7 @@ class RenderConfig:
     # views_release: no rendering; the pipeline imports Zero123's renders (pipeline.views_release)
     # with the render stage's pool, and only hfov_deg and png_compression apply.
     backend: Literal["pyrender", "blender", "views_release"] = "pyrender"
-    image_size: int = field(default=256, metadata={"min": 16, "max": 4096, "help": "square image side, px"})
+    image_size: int = field(default=128, metadata={"min": 16, "max": 4096, "help": "square image side, px"})
     views_per_object: int = field(default=12, metadata={"min": 1, "max": 10_000})
     radius_range: tuple[float, float] = field(default=(1.5, 2.2), metadata={"min": 0.5, "max": 100.0})
     hfov_deg: float = field(default=49.1, metadata={"min": 5.0, "max": 150.0})

@@ -117,7 +117,7 @@ class ModelConfig:
                   "ignored by other pose heads")
     triangulate_prior: float = _f(0.1, 1e-6, 1e3, "weight of the monocular depths against the triangulation "
                                                   "(model.triangulate_iters)")
-    triangulate_train: bool = _f(False, help="training too: L_rot on the triangulated dR (the solver inference uses), "
+    triangulate_train: bool = _f(True, help="training too: L_rot on the triangulated dR (the solver inference uses), "
                                              "so the depths are trained towards what the other view implies")
 
     def __post_init__(self):

@@ -366,7 +366,8 @@ def test_query_alone_training_scores_only_the_given_direction(learned):
 
 def test_triangulation_changes_only_the_inference_pose():
     torch.manual_seed(0)
-    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=0)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=0,
+                  triangulate_train=False)
     plain = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
     tri = SACPose(replace(cfg, triangulate_iters=2, triangulate_prior=0.1), plain.loss_cfg)
     tri.load_state_dict(plain.state_dict())
@@ -383,7 +384,8 @@ def test_triangulate_train_solves_the_training_pose_as_inference_does():
     """model.triangulate_train: the training forward returns the triangulated dR (the one inference
     returns), so L_rot reaches the monocular depths through the triangulation, with finite gradients."""
     torch.manual_seed(0)
-    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=2)
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, triangulate_iters=2,
+                  triangulate_train=False)
     plain = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
     trained = SACPose(replace(cfg, triangulate_train=True), plain.loss_cfg)
     trained.load_state_dict(plain.state_dict())
