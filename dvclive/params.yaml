@@ -25,6 +25,7 @@ train:
   deterministic: true
   log_every_steps: 10
   max_steps: 0
+  val_pairs_per_epoch: 1024
 model:
   image_size: 64
   patch_size: 16
@@ -70,3 +71,4 @@ model:
   test_time_views: mirror_swap
   triangulate_iters: 2
   triangulate_prior: 0.1
+  triangulate_train: true
