@@ -149,7 +149,7 @@ train:
   ema_decay: 0.0  # > 0: an exponential moving average of the weights is scored each epoch and saved as the model
   device: auto
   amp: false  # bfloat16 autocast on CUDA
-  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 7113 steps do not pay back) | always | never
+  compile: auto  # torch.compile the training step (inductor): auto = runs of 10000 steps or more (2 CPU cores: a step 0.83x, but a cold compile of about 3 min that the default 6096 steps do not pay back) | always | never
   deterministic: true  # deterministic torch algorithms
   log_every_steps: 10
   max_steps: 0  # stop after this many steps; 0 = all epochs
