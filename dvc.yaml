@@ -18,6 +18,8 @@ vars:
       predictions: metrics/predictions.parquet
       plots: metrics/plots
       reports: reports
+      eval_sets: data/eval_sets
+      eval_sets_work: data/eval_sets.work
 
 stages:
   meshes:
@@ -171,11 +173,51 @@ stages:
     plots:
       - ${paths.live}/plots:
           cache: false
+  eval_sets:
+    # The extra mesh sets of evaluate.mesh_sets (the development set, the plain unseen objects ...),
+    # rendered and packed as test pairs with the render: and pack: settings. The work folder (not an
+    # output) keeps downloads, meshes and finished renders, so a new set renders alone.
+    cmd: python -m pipeline.eval_sets --out ${paths.eval_sets} --work ${paths.eval_sets_work}
+    deps:
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/params.py
+      - render
+      - sacpose/__init__.py
+      - sacpose/config.py
+      - pipeline/eval_sets.py
+      - pipeline/pybullet_set.py
+      - pipeline/meshsets.py
+      - pipeline/mesh_index.py
+      - pipeline/procedural.py
+      - pipeline/objaverse.py
+      - pipeline/views_release.py
+      - pipeline/views.py
+      - pipeline/render_units.py
+      - pipeline/render_run.py
+      - pipeline/executors.py
+      - pipeline/shards.py
+      - pipeline/pack.py
+      - pipeline/pairs.py
+      - pipeline/augment.py
+      - pipeline/splits.py
+      - sacpose/preprocess.py
+      - sacpose/geometry.py
+    params:
+      - evaluate.mesh_sets
+      - render
+      - pack
+    outs:
+      - ${paths.eval_sets}
   evaluate:
     cmd: >-
       python -m pipeline.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
       --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
+      --eval-sets ${paths.eval_sets}
     deps:
+      - ${paths.eval_sets}
       - ${paths.model}
       - ${paths.shards}/test
       - ${paths.shards}/val

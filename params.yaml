@@ -9,6 +9,16 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   assemblies: 3000  # random part assemblies (category "assembly"): with split.train_objects_per_category 1 nearly all of the training set; 3000 against 1500 0.4 to 1.2 deg better on unseen categories and 1.0 to 1.1 on the seen categories' validation objects over a whole run, two seeds (docs/probes.md)
   assembly_mirror_p: 0.0  # share of the assemblies made mirror-symmetric (reflected in a plane through them)
   assembly_lathe_p: 0.0  # chance that an assembly part is a random surface of revolution; both 0: the assemblies as before
+  shape_families:  # object-like training families (train only, like the assemblies): objects of each
+    blob: 0  # deformed spheres: stones, fruit, gourds
+    vessel: 0  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs
+    solid: 0  # superquadrics: rounded boxes, cushions, capsules
+  appearance:  # weights of the procedural objects' appearance modes, one drawn per object
+    parts: 1.0  # each part its own palette colour, with two gradients and stripes
+    single: 0.0  # one palette colour for the object, gradients and stripes kept
+    plain: 0.0  # one flat material colour (white, grey, black, wood, metal, plastic)
+    two_tone: 0.0  # a body material and an accent material on other parts
+    textured: 0.0  # a material under smooth noise, a printed band half the time
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000
@@ -26,6 +36,8 @@ render:
   light_intensity_range: [2.0, 4.0]
   light_elevation_range_deg: [10.0, 90.0]
   ambient_range: [0.3, 0.6]
+  fill_lights: 0  # up to this many dimmer directional fill lights per object (0 to N drawn)
+  gloss_p: 0.0  # share of objects rendered glossy (half of them metallic); pyrender only
   antialias: false  # pyrender 4x MSAA / Workbench 8 samples; off is ~2.5x faster on CPU GL and RGB edges match the mask
   save_depth: true  # store 16-bit depth PNGs (millimetres); pack carries them to the surface-point targets of L_geo
   workers: 0  # render processes; 0 = cores
@@ -49,7 +61,7 @@ split:
   seed: 0
   test_categories: []
   test_category_count: 3
-  train_only_categories: [assembly]  # never unseen: the procedural assemblies are training diversity, not a category
+  train_only_categories: [assembly, blob, vessel, solid]  # never unseen: the extra procedural families are training diversity, not categories
   val_fraction: 0.1
   train_objects_per_category: 1  # training objects kept per seen category (after val; assemblies are not capped); 0 = all (set it for a mesh set of your own). One: the assemblies carry the training; 1.0 to 1.8 deg better on unseen categories over a whole run than 18 (docs/probes.md)
 
@@ -178,6 +190,15 @@ evaluate:
     sequences_per_category: 0  # 0 = every sequence
     seed: 0
     background: keep
+  mesh_sets:  # extra mesh sets scored without retraining (stage eval_sets), each a section of metrics/eval.json
+    - name: dev_pybullet  # the development set: pybullet 3.2.7's bundled meshes (rocks, duck, bunny, lego, trays)
+      source: pybullet_data
+    - name: test_plain  # the unseen test objects again, one flat colour each (split.seed 0 draws these categories)
+      source: procedural
+      categories: [lamp, mug, teapot]
+      objects_per_category: 60
+      seed: 0
+      appearance: {parts: 0.0, plain: 1.0}
 
 gate:  # regression gate of scheduled retraining: python -m pipeline.gate
   baseline: reference/baseline_eval.json  # committed reference metrics

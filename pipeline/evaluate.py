@@ -63,6 +63,7 @@ class EvaluatePaths:
     breakdown: Path = path_field("per-category and per-angle-bin numbers to write (not a DVC metric)")
     predictions: Path = path_field("per-pair predictions (parquet) to write")
     plots: Path = path_field("folder for the dvc plots JSON and PNGs")
+    eval_sets: Path = path_field("packed extra mesh sets (stage eval_sets): <name>/test/")
 
 
 @dataclass
@@ -274,6 +275,17 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
                      summary["pairs"], summary["mae_deg"] or float("nan"), summary["median_deg"] or float("nan"),
                      summary["acc15"] or 0.0, summary["acc30"] or 0.0)
+    for spec in params.evaluate.mesh_sets:  # the extra mesh sets: every pair a test pair of that set
+        split_dir = paths.eval_sets / spec.name / "test"
+        if not (split_dir / "manifest.json").is_file():
+            raise SystemExit(f"{split_dir}: evaluate.mesh_sets {spec.name} is not packed (run the eval_sets stage)")
+        report[spec.name], breakdown[spec.name], curves, set_rows = evaluate_split(
+            split_dir, models, params, device, params.evaluate.val_baselines)
+        rows += [{**row, "split": spec.name} for row in set_rows]
+        write_plots(spec.name, curves, paths.plots, params.evaluate.angle_bin_deg)
+        for method, summary in report[spec.name].items():
+            log.info("%s %-8s pairs %d  mAE %.1f  Acc@30 %.3f", spec.name, method, summary["pairs"],
+                     summary["mae_deg"] or float("nan"), summary["acc30"] or 0.0)
     from pipeline.real_eval import real_sections  # it scores with this module's functions: imported here, no cycle
     for section, (methods, section_rows) in real_sections(models, params, device).items():  # {} unless a root is set
         report[section] = {method: headline(summary) for method, summary in methods.items() if method != "protocol"}

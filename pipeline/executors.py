@@ -43,8 +43,8 @@ log = logging.getLogger(__name__)
 # --- one renderer per process (both executors) ---------------------------------------------
 
 def _load_mesh_function():
-    from pipeline.meshsets import load_normalized_mesh
-    return load_normalized_mesh
+    from pipeline.meshsets import load_normalized_parts
+    return load_normalized_parts
 
 
 def _worker_threads(workers: int) -> int:

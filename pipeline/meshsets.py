@@ -9,6 +9,7 @@ crash. Normalisation follows the protocol: bounding-box centre at the origin, lo
 from __future__ import annotations
 
 import csv
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -55,16 +56,22 @@ def _sanitise(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "object"
 
 
+def mesh_files(folder: Path) -> list[Path]:
+    """Every mesh file under ``folder`` (an object shipped as parts), sorted by relative path."""
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+
+
 def _object_file(entry: Path) -> Path:
-    """The mesh file of one object entry (a file, or a folder holding one)."""
+    """The mesh of one object entry: a file, a folder's one mesh file, or the folder itself when it
+    holds several (every one of them is a part of the object)."""
     if entry.is_file():
         return entry
     shapenet = entry / "models" / "model_normalized.obj"
     if shapenet.is_file():
         return shapenet
-    candidates = sorted(p for p in entry.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    candidates = mesh_files(entry)
     # A folder without a mesh is kept as its own path and rejected with a reason later.
-    return candidates[0] if candidates else entry
+    return candidates[0] if len(candidates) == 1 else entry
 
 
 def discover_folder(root: Path) -> list[SourceObject]:
@@ -106,20 +113,43 @@ def discover_manifest(manifest: Path) -> list[SourceObject]:
 
 # --- loading and validation ----------------------------------------------------------------
 
+def load_parts(path: Path) -> list[trimesh.Trimesh]:
+    """The triangle-mesh parts of a file (a scene's geometries with their transforms applied), or of
+    every mesh file of a folder, each with its own material: flattening them into one mesh would
+    re-pack their textures into one atlas, which scrambles tiled texture coordinates."""
+    files = mesh_files(path) if path.is_dir() else [path]
+    if not files:
+        raise RejectedMesh("folder holds no mesh file")
+    parts = []
+    for file in files:
+        loaded = trimesh.load(str(file), process=False)
+        if isinstance(loaded, trimesh.Scene):
+            if not loaded.geometry:
+                raise RejectedMesh(f"{file.name}: empty scene")
+            loaded = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+            if not loaded:
+                raise RejectedMesh(f"{file.name}: point cloud or curves, no faces")
+        elif isinstance(loaded, trimesh.PointCloud):
+            raise RejectedMesh(f"{file.name}: point cloud, no faces")
+        elif not isinstance(loaded, trimesh.Trimesh):
+            raise RejectedMesh(f"{file.name}: not a triangle mesh ({type(loaded).__name__})")
+        parts += loaded if isinstance(loaded, list) else [loaded]
+    parts = [p for p in parts if len(p.faces)]
+    if not parts:
+        raise RejectedMesh("empty mesh (no faces)")
+    return parts
+
+
 def load_mesh(path: Path) -> trimesh.Trimesh:
-    """Load any trimesh-readable file as one mesh, flattening scenes with their transforms."""
-    loaded = trimesh.load(str(path), process=False)
-    if isinstance(loaded, trimesh.Scene):
-        if not loaded.geometry:
-            raise RejectedMesh("empty scene")
-        if all(not isinstance(g, trimesh.Trimesh) for g in loaded.geometry.values()):
-            raise RejectedMesh("point cloud or curves, no faces")
-        loaded = loaded.to_mesh()
-    if isinstance(loaded, trimesh.PointCloud):
-        raise RejectedMesh("point cloud, no faces")
-    if not isinstance(loaded, trimesh.Trimesh):
-        raise RejectedMesh(f"not a triangle mesh ({type(loaded).__name__})")
-    return loaded
+    """Load a file (or a folder of part files) as one mesh: its geometry, for validation and
+    normalisation. What the renderer draws is :func:`load_normalized_parts`."""
+    parts = load_parts(path)
+    if len(parts) == 1:
+        return parts[0]
+    return trimesh.Trimesh(np.concatenate([p.vertices for p in parts]),
+                           np.concatenate([p.faces + offset for p, offset in
+                                           zip(parts, np.cumsum([0] + [len(p.vertices) for p in parts[:-1]]))]),
+                           process=False)
 
 
 def validate(mesh: trimesh.Trimesh, config: MeshesConfig) -> None:
@@ -145,14 +175,22 @@ def normalising_transform(mesh: trimesh.Trimesh) -> np.ndarray:
     return transform
 
 
-def load_normalized_mesh(mesh_path: str | Path, transform=None) -> trimesh.Trimesh:
-    """The mesh of one index row, normalised: what the render stage draws."""
-    mesh = load_mesh(Path(mesh_path))
+def _normalise(mesh: trimesh.Trimesh, transform) -> trimesh.Trimesh:
     if transform is not None:
         matrix = np.asarray(transform, dtype=np.float64).reshape(4, 4)
         if not np.allclose(matrix, np.eye(4)):
             mesh.apply_transform(matrix)
     return mesh
+
+
+def load_normalized_mesh(mesh_path: str | Path, transform=None) -> trimesh.Trimesh:
+    """The geometry of one index row as one mesh, normalised (surface points, exports)."""
+    return _normalise(load_mesh(Path(mesh_path)), transform)
+
+
+def load_normalized_parts(mesh_path: str | Path, transform=None) -> list[trimesh.Trimesh]:
+    """The parts of one index row, normalised, each with its own material: what the render stage draws."""
+    return [_normalise(part, transform) for part in load_parts(Path(mesh_path))]
 
 
 def _row(obj_id: str, category: str, source: str, mesh_path: str, sha: str, mesh=None,
@@ -167,17 +205,24 @@ def _row(obj_id: str, category: str, source: str, mesh_path: str, sha: str, mesh
             "status": "rejected" if reason else "ok", "reason": reason}
 
 
+def folder_sha256(folder: Path) -> str:
+    """One digest of every file of an object folder (parts, materials, textures) and their names."""
+    lines = [f"{p.relative_to(folder).as_posix()}\t{sha256_file(p)}" for p in sorted(folder.rglob("*")) if p.is_file()]
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()
+
+
 def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
     """One index row for a user mesh, referenced in place with its normalising transform."""
     path, source = obj.path, str(obj.path)
-    if not path.is_file():
+    parts = mesh_files(path) if path.is_dir() else [path]
+    if not parts or not all(p.is_file() for p in parts):
         return _row(obj.object_id, obj.category, source, source, "", reason="no mesh file found")
-    sha = sha256_file(path)
-    size_mb = path.stat().st_size / 2**20
+    sha = sha256_file(path) if path.is_file() else folder_sha256(path)
+    size_mb = sum(p.stat().st_size for p in parts) / 2**20
     if size_mb > config.max_file_mb:
         return _row(obj.object_id, obj.category, source, source, sha,
                     reason=f"file is {size_mb:.1f} MB, over meshes.max_file_mb={config.max_file_mb}")
-    if path.suffix.lower() not in MESH_EXTENSIONS:
+    if path.is_file() and path.suffix.lower() not in MESH_EXTENSIONS:
         return _row(obj.object_id, obj.category, source, source, sha,
                     reason=f"unsupported file type '{path.suffix}' (expected {', '.join(MESH_EXTENSIONS)})")
     try:
@@ -191,22 +236,27 @@ def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
     return _row(obj.object_id, obj.category, source, source, sha, mesh, normalising_transform(mesh))
 
 
-def _build_procedural_object(task: tuple[str, int, int, Path, float, float]) -> dict:
-    """(category, index, seed, out_dir, assembly mirror p, assembly lathe p) -> the object's GLB written
-    and its index row."""
-    category, i, seed, out_dir, mirror_p, lathe_p = task
+def _build_procedural_object(task: tuple) -> dict:
+    """(category, index, seed, out_dir, assembly mirror p, assembly lathe p, appearance weights) -> the object's
+    GLB written and its index row."""
+    category, i, seed, out_dir, mirror_p, lathe_p, appearance = task
     object_id = f"{category}_{i:04d}"
-    mesh = procedural.make_object(category, seed, object_id, mirror_p, lathe_p)
+    mesh = procedural.make_object(category, seed, object_id, mirror_p, lathe_p, appearance)
     path = out_dir / category / f"{object_id}.glb"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, mesh.export(file_type="glb"))
     return _row(object_id, category, f"procedural:{category}/{i}", path.as_posix(), sha256_file(path), mesh, np.eye(4))
 
 
+def family_counts(config: MeshesConfig) -> dict[str, int]:
+    """Objects of each extra (train-only) family: the assemblies and the object-like shape families."""
+    return {"assembly": config.assemblies, **config.shape_families.as_dict()}
+
+
 def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     """Generate the embedded set as GLB files under ``out_dir``; one index row per object."""
-    # An empty list means every category and every extra family (the assemblies); a list names
-    # what to build, an extra family among them.
+    # An empty list means every category and every extra family (the assemblies, the shape families);
+    # a list names what to build, extra families among them.
     wanted = set(config.categories)
     unknown = sorted(wanted - set(procedural.CATEGORIES) - set(procedural.EXTRA_FAMILIES))
     if unknown:
@@ -214,9 +264,13 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
                            f"available: {', '.join(sorted({**procedural.CATEGORIES, **procedural.EXTRA_FAMILIES}))}")
     categories = sorted(wanted - set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.CATEGORIES)
     families = sorted(wanted & set(procedural.EXTRA_FAMILIES)) if wanted else sorted(procedural.EXTRA_FAMILIES)
+    counts = family_counts(config)
     jobs = [(c, i) for c in categories for i in range(config.objects_per_category)]
-    jobs += [(family, i) for family in families for i in range(config.assemblies)]
-    tasks = [(category, i, config.seed, out_dir, config.assembly_mirror_p, config.assembly_lathe_p)
+    jobs += [(family, i) for family in families for i in range(counts[family])]
+    # parts alone passes None: the original colouring draws nothing more, so the set keeps its bytes
+    weights = config.appearance.as_dict()
+    appearance = None if all(w == 0 for name, w in weights.items() if name != "parts") else weights
+    tasks = [(category, i, config.seed, out_dir, config.assembly_mirror_p, config.assembly_lathe_p, appearance)
              for category, i in jobs]
     workers = min(config.workers or os.cpu_count() or 1, max(1, len(tasks) // 8))  # a process pays its start-up
     progress = dict(total=len(tasks), desc="meshes", unit="obj", disable=None)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -21,6 +22,36 @@ from sacpose.config import TrainConfig
 
 __all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_overrides", "read_params_mapping",
            "section_digest"]
+
+
+@dataclass(frozen=True)
+class AppearanceWeights:
+    """Relative weights of the procedural objects' appearance modes (``pipeline.procedural.APPEARANCES``)."""
+
+    parts: float = field(default=1.0, metadata={"min": 0.0})  # each part its own colour, gradients and stripes
+    single: float = field(default=0.0, metadata={"min": 0.0})  # one colour, gradients and stripes kept
+    plain: float = field(default=0.0, metadata={"min": 0.0})  # one flat material colour
+    two_tone: float = field(default=0.0, metadata={"min": 0.0})  # a body and an accent material
+    textured: float = field(default=0.0, metadata={"min": 0.0})  # a material under noise, a printed band half the time
+
+    def __post_init__(self):
+        if sum(self.as_dict().values()) <= 0:
+            raise ValueError("appearance: every weight is 0; give at least one mode a weight above 0")
+
+    def as_dict(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in ("parts", "single", "plain", "two_tone", "textured")}
+
+
+@dataclass(frozen=True)
+class ShapeFamilies:
+    """How many objects of each object-like training family the procedural set adds (train only)."""
+
+    blob: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # deformed spheres: stones, fruit, gourds
+    vessel: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # surfaces of revolution, handles, spouts
+    solid: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # superquadrics: rounded boxes, cushions
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in ("blob", "vessel", "solid")}
 
 
 @dataclass(frozen=True)
@@ -40,6 +71,10 @@ class MeshesConfig:
     # chance that a part is a random surface of revolution; 0 leaves the assemblies as they were.
     assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    # Object-like families (train only, like the assemblies), built when `categories` is empty or names them.
+    shape_families: ShapeFamilies = ShapeFamilies()
+    # How the procedural objects are coloured: weights of the appearance modes, drawn per object.
+    appearance: AppearanceWeights = AppearanceWeights()
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).
@@ -62,7 +97,7 @@ class SplitConfig:
     test_categories: tuple[str, ...] = ()
     test_category_count: int = field(default=3, metadata={"min": 1})
     # Categories that only ever train (never drawn or named as unseen), e.g. the procedural "assembly".
-    train_only_categories: tuple[str, ...] = ("assembly",)
+    train_only_categories: tuple[str, ...] = ("assembly", "blob", "vessel", "solid")
     val_fraction: float = field(default=0.1, metadata={"min": 0.0, "max": 0.9})
     # At most this many training objects per seen category (not the train-only ones), drawn with the
     # seed after validation; the rest are left out of every split. 0 = all. It sets the training mix
@@ -133,6 +168,24 @@ class Co3dConfig:
 
 
 @dataclass(frozen=True)
+class MeshSetSpec:
+    """An extra mesh set scored by a trained model (``evaluate.mesh_sets``): every object is a test object."""
+
+    name: str  # its section in metrics/eval.json
+    # procedural (the generator, e.g. other appearances of the unseen categories) | pybullet_data (the
+    # development set, fetched by pipeline.mesh_sets.external) | a folder ROOT/<category>/<object> | a CSV manifest
+    source: str
+    categories: tuple[str, ...] = ()  # procedural: the categories to build (empty: all)
+    objects_per_category: int = field(default=60, metadata={"min": 1, "max": 100_000})  # procedural
+    seed: int = field(default=0, metadata={"min": 0})  # procedural: meshes.seed gives the same shapes
+    appearance: AppearanceWeights = AppearanceWeights()  # procedural
+
+    def __post_init__(self):
+        if not re.fullmatch(r"[a-z][a-z0-9_]*", self.name) or self.name in ("test", "val", "train"):
+            raise ValueError(f"name: {self.name!r} must be lower-case letters, digits and _ (not test, val or train)")
+
+
+@dataclass(frozen=True)
 class EvaluateConfig:
     """What the evaluate stage measures, and against what."""
 
@@ -150,6 +203,16 @@ class EvaluateConfig:
     # Real photographs (README: Real images): each adds its section to metrics/eval.json when its root is set.
     linemod: LinemodConfig = LinemodConfig()
     co3d: Co3dConfig = Co3dConfig()
+    # Extra mesh sets scored without retraining (stage mesh_sets renders and packs them with render: and pack:).
+    mesh_sets: tuple[MeshSetSpec, ...] = (
+        MeshSetSpec("dev_pybullet", "pybullet_data"),
+        MeshSetSpec("test_plain", "procedural", categories=("lamp", "mug", "teapot"),
+                    appearance=AppearanceWeights(parts=0.0, plain=1.0)))
+
+    def __post_init__(self):
+        names = [spec.name for spec in self.mesh_sets]
+        if len(set(names)) != len(names):
+            raise ValueError(f"mesh_sets: duplicate names in {names}")
 
 
 @dataclass(frozen=True)

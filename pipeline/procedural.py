@@ -330,13 +330,86 @@ def build_assembly(rng: Rng, mirror_p: float = 0.0, lathe_p: float = 0.0) -> lis
     return parts
 
 
+def blob(rng: Rng) -> trimesh.Trimesh:
+    """A deformed sphere: radius modulated by a few random low-frequency waves (a pebble, a fruit, a rock);
+    one in three coarse enough to show facets (the renderer splits normals at sharp edges)."""
+    mesh = trimesh.creation.icosphere(subdivisions=int(rng.choice([1, 3, 3])), radius=0.5)
+    directions = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)  # (V, 3)
+    waves = rng.normal(size=(int(rng.integers(3, 7)), 3)) * rng.uniform(1.0, 3.0)  # frequencies (K, 3)
+    phases, amplitudes = rng.uniform(0, 2 * np.pi, len(waves)), rng.uniform(0.03, 0.12, len(waves))
+    radius = 1.0 + np.sin(directions @ waves.T + phases) @ amplitudes  # (V,)
+    mesh.vertices = directions * (0.5 * radius)[:, None] * rng.uniform(0.5, 1.0, size=3)
+    return mesh
+
+
+def superquadric(rng: Rng, n: int = 24) -> trimesh.Trimesh:
+    """A superellipsoid of random exponents and axes: from a rounded box to a cushion to a spindle."""
+    e1, e2 = rng.uniform(0.2, 1.6, size=2)
+    axes = rng.uniform(0.2, 0.5, size=3)
+    eta, omega = np.meshgrid(np.linspace(-np.pi / 2, np.pi / 2, n), np.linspace(-np.pi, np.pi, 2 * n, endpoint=False),
+                             indexing="ij")
+
+    def power(x, e):
+        return np.sign(x) * np.abs(x) ** e
+
+    xyz = np.stack([axes[0] * power(np.cos(eta), e1) * power(np.cos(omega), e2),
+                    axes[1] * power(np.cos(eta), e1) * power(np.sin(omega), e2),
+                    axes[2] * power(np.sin(eta), e1)], axis=-1).reshape(-1, 3)
+    return trimesh.convex.convex_hull(xyz)  # every superellipsoid with exponents <= 2 is convex
+
+
+def build_blob(rng: Rng) -> list[Part]:
+    """One smooth deformed body, sometimes with a second one fused on (a gourd, a stone, a bun)."""
+    parts = [Part(blob(rng), 0)]
+    if rng.random() < 0.4:
+        second = blob(rng)
+        second.apply_scale(rng.uniform(0.4, 0.8))
+        second.apply_translation(_unit(rng.normal(size=3)) * 0.3)
+        parts.append(Part(second, 1))
+    return parts
+
+
+def build_vessel(rng: Rng) -> list[Part]:
+    """A surface of revolution (bottle, vase, jar, bowl) with optional handle, spout and lid."""
+    height = rng.uniform(0.4, 1.2)
+    radius = rng.uniform(0.15, 0.45)
+    body = lathe(rng, radius, height)
+    body.apply_translation([0, 0, height / 2])
+    parts = [Part(body, 0)]
+    if rng.random() < 0.45:  # a handle on one side
+        size = rng.uniform(0.1, 0.25)
+        parts.append(Part(ring(size, rng.uniform(0.02, 0.05), [radius * 0.9, 0, height * rng.uniform(0.35, 0.65)],
+                               axis=(0, 1, 0), arc=np.pi * rng.uniform(0.9, 1.2), facing=(1, 0, 0)), 1))
+    if rng.random() < 0.35:  # a spout opposite the handle
+        z = height * rng.uniform(0.3, 0.7)
+        parts.append(Part(rod([-radius * 0.8, 0, z], [-radius - rng.uniform(0.1, 0.35), 0, z + rng.uniform(0.05, 0.3)],
+                              rng.uniform(0.02, 0.05)), 2))
+    if rng.random() < 0.4:  # a lid or cap
+        parts.append(Part(rod([0, 0, height * 0.98], [0, 0, height + rng.uniform(0.03, 0.12)],
+                              radius * rng.uniform(0.3, 0.9)), 3))
+    return parts
+
+
+def build_solid(rng: Rng) -> list[Part]:
+    """A superquadric body (rounded box, cushion, capsule), sometimes with a smaller one on top."""
+    parts = [Part(superquadric(rng), 0)]
+    if rng.random() < 0.5:
+        top = superquadric(rng)
+        top.apply_scale(rng.uniform(0.3, 0.6))
+        top.apply_translation([rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), parts[0].mesh.bounds[1][2]])
+        parts.append(Part(top, 1))
+    return parts
+
+
 CATEGORIES: dict[str, Callable[[Rng], list[Part]]] = {
     "airplane": build_airplane, "bench": build_bench, "car": build_car, "chair": build_chair,
     "desk_fan": build_desk_fan, "guitar": build_guitar, "hammer": build_hammer, "lamp": build_lamp,
     "mug": build_mug, "shelf": build_shelf, "table": build_table, "teapot": build_teapot,
 }
 # Families that are not object categories: built only when ``meshes.assemblies`` asks for them.
-EXTRA_FAMILIES: dict[str, Callable[[Rng], list[Part]]] = {"assembly": build_assembly}
+# Their counts: ``meshes.assemblies`` and ``meshes.shape_families``.
+EXTRA_FAMILIES: dict[str, Callable[[Rng], list[Part]]] = {"assembly": build_assembly, "blob": build_blob,
+                                                          "vessel": build_vessel, "solid": build_solid}
 
 
 # --- appearance ----------------------------------------------------------------------------
@@ -365,9 +438,93 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+# Appearance modes of an object (``meshes.appearance`` gives each a weight):
+# parts: each part its own palette colour, with the gradients and stripes (the original set);
+# single: one palette colour for the whole object, gradients and stripes kept;
+# plain: one flat material colour (white, grey, black, wood, metal, plastic), no pattern;
+# two_tone: a body material and an accent material on the other parts, no pattern;
+# textured: a material colour under a smooth 3D noise (grain, marbling), with a printed band half the time.
+APPEARANCES = ("parts", "single", "plain", "two_tone", "textured")
+
+
+def material_colour(rng: Rng) -> np.ndarray:
+    """One RGB colour in [0, 1] as real materials come: a share white, grey, black, wood, metal, plastic."""
+    kind = rng.choice(6, p=[0.2, 0.15, 0.12, 0.15, 0.13, 0.25])
+    if kind == 0:  # white / off-white
+        return np.clip(rng.uniform(0.82, 0.97) + rng.normal(0, 0.02, 3), 0, 1)
+    if kind == 1:  # grey
+        return np.full(3, rng.uniform(0.35, 0.75))
+    if kind == 2:  # black / near-black
+        return np.full(3, rng.uniform(0.05, 0.2))
+    if kind == 3:  # wood / leather
+        return np.asarray(colorsys.hsv_to_rgb(rng.uniform(0.05, 0.11), rng.uniform(0.35, 0.75), rng.uniform(0.3, 0.8)))
+    if kind == 4:  # metal: cool greys, brass
+        if rng.random() < 0.7:
+            return np.clip(np.full(3, rng.uniform(0.5, 0.85)) + [0, 0, 0.03], 0, 1)
+        return np.asarray(colorsys.hsv_to_rgb(rng.uniform(0.11, 0.15), rng.uniform(0.4, 0.7), rng.uniform(0.6, 0.9)))
+    return np.asarray(colorsys.hsv_to_rgb(rng.random(), rng.uniform(0.5, 0.95), rng.uniform(0.4, 0.95)))  # plastic
+
+
+def smooth_noise(vertices: np.ndarray, rng_state: dict) -> np.ndarray:
+    """(V,) in about [-1, 1]: a sum of random low-frequency 3D waves (object space)."""
+    return np.sin(vertices @ rng_state["freqs"].T + rng_state["phases"]).mean(axis=1) * np.sqrt(2.0)
+
+
+def textured_colours(vertices: np.ndarray, base: np.ndarray, texture: dict) -> np.ndarray:
+    """RGB (V, 3): the base material under noise; inside the printed band a label colour with stripes."""
+    rgb = base[None] * (1.0 + texture["strength"] * smooth_noise(vertices, texture))[:, None]
+    if texture["band"] is not None:
+        height = vertices @ texture["band"]["axis"]
+        inside = np.abs(height - texture["band"]["centre"]) < texture["band"]["half_width"]
+        print_ = np.sin(2 * np.pi * texture["band"]["freq"] * (vertices @ texture["band"]["print_dir"])) > 0
+        label = np.where(print_[:, None], texture["band"]["ink"][None], texture["band"]["paper"][None])
+        rgb = np.where(inside[:, None], label, rgb)
+    return rgb
+
+
+def appearance_draws(rng: Rng, weights: dict[str, float]) -> dict:
+    """Everything an object's appearance needs, from its own generator (the shape's draws stay apart)."""
+    names = [name for name in APPEARANCES if weights.get(name, 0.0) > 0]
+    p = np.asarray([weights[name] for name in names], dtype=float)
+    mode = names[int(rng.choice(len(names), p=p / p.sum()))]
+    draws = {"mode": mode, "body": material_colour(rng), "accent": material_colour(rng),
+             "accent_p": rng.uniform(0.3, 1.0)}
+    band = None
+    if rng.random() < 0.5:
+        ink, paper = material_colour(rng), material_colour(rng)
+        band = {"axis": _unit(rng.normal(size=3)), "centre": rng.uniform(-0.2, 0.2), "half_width": rng.uniform(0.06, 0.2),
+                "print_dir": _unit(rng.normal(size=3)), "freq": rng.uniform(5, 15), "ink": ink, "paper": paper}
+    draws["texture"] = {"freqs": rng.normal(size=(6, 3)) * rng.uniform(2.0, 8.0), "phases": rng.uniform(0, 2 * np.pi, 6),
+                        "strength": rng.uniform(0.1, 0.35), "band": band}
+    return draws
+
+
+def to_rgba(rgb: np.ndarray) -> np.ndarray:
+    rgba = np.concatenate([np.clip(rgb, 0, 1) * 255, np.full((len(rgb), 1), 255.0)], axis=1)
+    return np.round(rgba).astype(np.uint8)
+
+
+def part_colours(vertices: np.ndarray, slot: int, colours: np.ndarray, pattern: dict, look: dict | None,
+                 accent_parts: set[int]) -> np.ndarray:
+    """RGBA uint8 per vertex of one part under the object's appearance ``look`` (None: parts)."""
+    mode = "parts" if look is None else look["mode"]
+    if mode == "parts":
+        return vertex_colours(vertices, colours[slot % len(colours)], pattern)
+    if mode == "single":
+        return vertex_colours(vertices, colours[0], pattern)
+    base = look["accent"] if (mode == "two_tone" and slot in accent_parts) else look["body"]
+    if mode == "textured":
+        return to_rgba(textured_colours(vertices, base, look["texture"]))
+    return to_rgba(np.broadcast_to(base, (len(vertices), 3)))
+
+
 def make_object(category: str, seed: int, object_id: str, assembly_mirror_p: float = 0.0,
-                assembly_lathe_p: float = 0.0) -> trimesh.Trimesh:
-    """Build, normalise (bbox centre at the origin, longest side 1) and colour one object."""
+                assembly_lathe_p: float = 0.0, appearance: dict[str, float] | None = None) -> trimesh.Trimesh:
+    """Build, normalise (bbox centre at the origin, longest side 1) and colour one object.
+
+    ``appearance``: weights of the :data:`APPEARANCES` modes (None: parts alone). The mode and its
+    colours come from a generator of their own, so an object keeps its shape under any appearance.
+    """
     rng = object_rng(seed, object_id)
     if category == "assembly":
         parts = build_assembly(rng, assembly_mirror_p, assembly_lathe_p)
@@ -381,12 +538,18 @@ def make_object(category: str, seed: int, object_id: str, assembly_mirror_p: flo
     tint_dir = _unit(np.cross(shade_dir, _unit(rng.normal(size=3))))  # never parallel to shade_dir
     pattern = {"shade_dir": shade_dir, "tint_dir": tint_dir, "tint": np.asarray(colorsys.hsv_to_rgb(rng.random(), 0.8, 1.0)),
                "stripe_dir": _unit(rng.normal(size=3)), "stripe_freq": rng.uniform(4, 8)}
+    look = None
+    if appearance and any(w > 0 for name, w in appearance.items() if name != "parts"):
+        look = appearance_draws(np.random.default_rng([seed, stable_int(object_id), 1]), appearance)
+    slots = sorted({p.colour_slot for p in parts})
+    accent_parts = set() if look is None else {s for s in slots[1:] if
+                                               stable_int(f"{object_id}/{s}") % 1000 < 1000 * look["accent_p"]}
     meshes = []
     for part in parts:
         vertices = (part.mesh.vertices - centre) * scale
         vertices, faces = trimesh.remesh.subdivide_to_size(vertices, part.mesh.faces, max_edge=MAX_EDGE)
         mesh = trimesh.Trimesh(vertices, faces, process=False)
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=vertex_colours(
-            vertices, colours[part.colour_slot % len(colours)], pattern))
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=part_colours(
+            vertices, part.colour_slot, colours, pattern, look, accent_parts))
         meshes.append(mesh)
     return trimesh.util.concatenate(meshes)

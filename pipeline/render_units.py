@@ -111,11 +111,12 @@ def object_rng(seed: int, object_id: str) -> np.random.Generator:
 
 def object_setup(config: RenderConfig, object_id: str):
     """The cameras and lighting of one object: independent child streams of its generator."""
-    camera_rng, light_rng = object_rng(config.seed, object_id).spawn(2)
+    # spawn(3)'s first two children are spawn(2)'s: cameras and key light stay as they were
+    camera_rng, light_rng, look_rng = object_rng(config.seed, object_id).spawn(3)
     cameras = sample_cameras(camera_rng, config.views_per_object, config.image_size, config.hfov_deg,
                              config.radius_range, config.elevation_range_deg, config.roll_range_deg)
     lighting = sample_lighting(light_rng, config.light_intensity_range, config.light_elevation_range_deg,
-                               config.ambient_range)
+                               config.ambient_range, config.fill_lights, config.gloss_p, look_rng)
     return cameras, lighting
 
 
@@ -139,9 +140,10 @@ def render_shard(renderer, task: ObjectTask, config: RenderConfig, load_mesh) ->
     timings: dict[str, float] = {}
     try:
         start = time.perf_counter()
-        mesh = load_mesh(task.mesh_path, task.transform)
-        if len(mesh.faces) > config.max_faces:
-            raise _Reject(f"{len(mesh.faces)} faces exceed render.max_faces={config.max_faces}")
+        mesh = load_mesh(task.mesh_path, task.transform)  # a mesh, or a list of parts with their own materials
+        faces = sum(len(part.faces) for part in (mesh if isinstance(mesh, list) else [mesh]))
+        if faces > config.max_faces:
+            raise _Reject(f"{faces} faces exceed render.max_faces={config.max_faces}")
         timings["load"] = time.perf_counter() - start
         cameras, lighting = object_setup(config, task.object_id)
         before = dict(renderer.timings)

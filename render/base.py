@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 from dataclasses import dataclass
-from typing import Optional, Protocol, Sequence
+from typing import Optional, Protocol, Sequence, Union
 
 import numpy as np
 import trimesh
@@ -153,11 +153,40 @@ def mesh_data(mesh: trimesh.Trimesh, smooth_angle_deg: float = SMOOTH_ANGLE_DEG)
     return MeshData(vertices, faces, normals, vertex_colors=np.ascontiguousarray(colours[:, :4]))
 
 
+# What a backend draws: one mesh, or an object's parts, each with its own material.
+Mesh = Union[trimesh.Trimesh, MeshData, Sequence[Union[trimesh.Trimesh, MeshData]]]
+
+
+def mesh_parts(mesh: Mesh) -> list[MeshData]:
+    """The arrays of every part of ``mesh`` (one mesh is one part)."""
+    parts = [mesh] if isinstance(mesh, (trimesh.Trimesh, MeshData)) else list(mesh)
+    if not parts:
+        raise ValueError("mesh_parts: no parts given")
+    return [part if isinstance(part, MeshData) else mesh_data(part) for part in parts]
+
+
+def merge_parts(parts: Sequence[MeshData]) -> MeshData:
+    """One vertex-coloured mesh of several parts (a textured part takes its texture's mean colour):
+    for a backend that draws one material per object."""
+    if len(parts) == 1:
+        return parts[0]
+    colours = []
+    for part in parts:
+        if part.textured:
+            mean = part.texture[..., :3].reshape(-1, 3).mean(axis=0)
+            colours.append(np.tile(np.r_[np.round(mean), 255].astype(np.uint8), (len(part.vertices), 1)))
+        else:
+            colours.append(part.vertex_colors)
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    return MeshData(np.concatenate([p.vertices for p in parts]),
+                    np.concatenate([p.faces + o for p, o in zip(parts, offsets)]).astype(np.int32),
+                    np.concatenate([p.normals for p in parts]), vertex_colors=np.concatenate(colours))
+
+
 class Renderer(Protocol):
     """A backend: holds its renderer (GL context, Blender process) across objects."""
 
-    def render(self, mesh: trimesh.Trimesh | MeshData, cameras: Sequence[Camera],
-               lighting: Lighting) -> list[View]:
+    def render(self, mesh: Mesh, cameras: Sequence[Camera], lighting: Lighting) -> list[View]:
         ...
 
     def close(self) -> None:

@@ -40,7 +40,7 @@ import numpy as np
 import OpenEXR
 import trimesh
 
-from render.base import MeshData, View, check_cameras, mesh_data
+from render.base import MeshData, View, check_cameras, merge_parts, mesh_data, mesh_parts
 from render.camera import Camera
 from render.egl import require_egl
 from render.lighting import Lighting
@@ -444,10 +444,13 @@ class BlenderRenderer:
             raise RuntimeError(f"Blender worker process died while {what} (exit code {code}"
                                f"{', a crash signal' if code is not None and code < 0 else ''})") from None
 
-    def render(self, mesh: trimesh.Trimesh | MeshData, cameras: Sequence[Camera], lighting: Lighting) -> list[View]:
-        """One :class:`View` per camera of ``mesh`` under ``lighting``."""
+    def render(self, mesh, cameras: Sequence[Camera], lighting: Lighting) -> list[View]:
+        """One :class:`View` per camera of ``mesh`` (one mesh, or a list of parts) under ``lighting``.
+
+        Blender draws one material per object: several parts are merged, a textured part taking its
+        texture's mean colour (pyrender draws each part with its own material)."""
         check_cameras(cameras, self.image_size)
-        data = mesh if isinstance(mesh, MeshData) else mesh_data(mesh)
+        data = merge_parts(mesh_parts(mesh))
         if not self.isolate:
             return self._scene.render(data, cameras, lighting)
         self._conn.send(("render", data, list(cameras), lighting))

@@ -60,6 +60,11 @@ class RenderConfig:
     light_intensity_range: tuple[float, float] = field(default=(2.0, 4.0), metadata={"min": 0.0, "max": 100.0})
     light_elevation_range_deg: tuple[float, float] = field(default=(10.0, 90.0), metadata={"min": -90.0, "max": 90.0})
     ambient_range: tuple[float, float] = field(default=(0.3, 0.6), metadata={"min": 0.0, "max": 10.0})
+    # Up to this many dimmer fill lights per object (0 to N, drawn), from anywhere, at 0.2 to 0.6 of the key.
+    fill_lights: int = field(default=0, metadata={"min": 0, "max": 4})
+    # Share of objects drawn glossy (roughness 0.15 to 0.5) and, half of those, metallic (0.5 to 0.9);
+    # the rest matte (roughness 0.8, not metallic). pyrender only: Blender keeps its materials.
+    gloss_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     # Anti-aliased edges: pyrender 4x MSAA, Workbench 8 samples (Cycles always filters).
     # Off, each pixel is its centre's sample, so RGB edges match the mask exactly, and
     # software GL (llvmpipe) renders about 2.5x faster (bench/render.py).

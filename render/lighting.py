@@ -21,11 +21,19 @@ from render.camera import sample_directions
 
 @dataclass(frozen=True)
 class Lighting:
-    """``direction`` (3,) is the unit vector the light travels along (from the light to the object)."""
+    """How one object is lit and how its surface answers the light.
+
+    ``direction`` (3,) is the unit vector the key light travels along (from the light to the object);
+    ``fills`` are further directional lights as (direction, intensity); ``roughness`` and ``metallic``
+    are the surface's PBR response (pyrender; Blender keeps its own materials).
+    """
 
     direction: np.ndarray
     intensity: float
     ambient: float
+    fills: tuple[tuple[np.ndarray, float], ...] = ()
+    roughness: float = 0.8
+    metallic: float = 0.0
 
     @property
     def azimuth_rad(self) -> float:
@@ -39,9 +47,25 @@ DEFAULT_LIGHTING = Lighting(direction=np.array([-0.3, -0.4, -0.866]) / np.linalg
 
 def sample_lighting(rng: np.random.Generator, intensity_range: tuple[float, float] = (2.0, 4.0),
                     elevation_range_deg: tuple[float, float] = (10.0, 90.0),
-                    ambient_range: tuple[float, float] = (0.3, 0.6)) -> Lighting:
-    """One object's light: the source direction uniform on the zone above the given elevations."""
+                    ambient_range: tuple[float, float] = (0.3, 0.6), fill_lights: int = 0,
+                   gloss_p: float = 0.0, look_rng: np.random.Generator | None = None) -> Lighting:
+    """One object's light: the source direction uniform on the zone above the given elevations.
+
+    ``fill_lights`` and ``gloss_p`` draw from ``look_rng`` only (when either is set), so the key
+    light of an object stays what it was without them.
+    """
     source = sample_directions(rng, 1, elevation_range_deg)[0]  # where the light comes from
     intensity = float(rng.uniform(*intensity_range))
     ambient = float(rng.uniform(*ambient_range))
-    return Lighting(direction=-source, intensity=intensity, ambient=ambient)
+    if look_rng is None or (fill_lights == 0 and gloss_p == 0):
+        return Lighting(direction=-source, intensity=intensity, ambient=ambient)
+    count = int(look_rng.integers(0, fill_lights + 1))
+    fills = tuple((-d, float(intensity * look_rng.uniform(0.2, 0.6)))
+                  for d in sample_directions(look_rng, count, None)) if count else ()
+    roughness, metallic = 0.8, 0.0
+    if look_rng.random() < gloss_p:
+        roughness = float(look_rng.uniform(0.15, 0.5))
+        metallic = float(look_rng.uniform(0.5, 0.9)) if look_rng.random() < 0.5 else 0.0
+    ambient *= 1.0 - 0.3 * (count > 0)  # fills brighten the shadows that ambient would
+    return Lighting(direction=-source, intensity=intensity, ambient=float(ambient), fills=fills,
+                    roughness=roughness, metallic=metallic)

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import trimesh
 
-from render.base import MeshData, View, check_cameras, mesh_data
+from render.base import Mesh, MeshData, View, check_cameras, mesh_parts
 from render.camera import Camera
 from render.egl import OSMESA_HINT, EGL_HINT, RendererUnavailable, egl_problem, osmesa_problem
 from render.lighting import Lighting
@@ -103,6 +103,7 @@ class PyrenderRenderer:
         self._camera_node = self._scene.add(pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=Z_NEAR, zfar=Z_FAR))
         self._light_node = self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0))
         self._mesh_node = None
+        self._fill_nodes = []
         if not config.antialias:
             self._disable_multisampling()
         self._instrument_readback()
@@ -144,36 +145,43 @@ class PyrenderRenderer:
 
         self._offscreen._renderer._read_main_framebuffer = timed_read
 
-    def _build_mesh(self, data: MeshData):
+    def _build_mesh(self, parts: Sequence[MeshData], lighting: Lighting):
+        """One pyrender mesh of one primitive per part, each with its own material (texture or colours)."""
+        return self._pyrender.Mesh(primitives=[self._primitive(data, lighting) for data in parts])
+
+    def _primitive(self, data: MeshData, lighting: Lighting):
         pyrender = self._pyrender
+        surface = dict(metallicFactor=lighting.metallic, roughnessFactor=lighting.roughness, alphaMode="OPAQUE")
         if data.textured:
             channels = "RGBA" if data.texture.shape[2] == 4 else "RGB"
             texture = pyrender.Texture(source=data.texture, source_channels=channels)
-            material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, metallicFactor=0.0,
-                                                          roughnessFactor=0.8, alphaMode="OPAQUE")
+            material = pyrender.MetallicRoughnessMaterial(baseColorTexture=texture, **surface)
             primitive = pyrender.Primitive(positions=data.vertices, normals=data.normals, texcoord_0=data.uv,
                                            indices=data.faces, material=material)
         else:
-            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0,
-                                                          roughnessFactor=0.8, alphaMode="OPAQUE")
+            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **surface)
             primitive = pyrender.Primitive(positions=data.vertices, normals=data.normals,
                                            color_0=data.vertex_colors.astype(np.float32) / 255.0,
                                            indices=data.faces, material=material)
-        return pyrender.Mesh(primitives=[primitive])
+        return primitive
 
-    def render(self, mesh: trimesh.Trimesh | MeshData, cameras: Sequence[Camera], lighting: Lighting) -> list[View]:
-        """One :class:`View` per camera of ``mesh`` under ``lighting``."""
+    def render(self, mesh: Mesh, cameras: Sequence[Camera], lighting: Lighting) -> list[View]:
+        """One :class:`View` per camera of ``mesh`` (one mesh, or a list of parts) under ``lighting``."""
         check_cameras(cameras, self.image_size)
         start = time.perf_counter()
-        data = mesh if isinstance(mesh, MeshData) else mesh_data(mesh)
+        parts = mesh_parts(mesh)
         if self._mesh_node is not None:
             self._scene.remove_node(self._mesh_node)
             self._mesh_node = None
-        self._mesh_node = self._scene.add(self._build_mesh(data))
+        self._mesh_node = self._scene.add(self._build_mesh(parts, lighting))
         self._scene.ambient_light = np.full(3, lighting.ambient)
         light = self._light_node.light
         light.intensity = lighting.intensity
         self._scene.set_pose(self._light_node, light_pose(lighting.direction))
+        for node in self._fill_nodes:
+            self._scene.remove_node(node)
+        self._fill_nodes = [self._scene.add(self._pyrender.DirectionalLight(color=np.ones(3), intensity=strength),
+                                            pose=light_pose(direction)) for direction, strength in lighting.fills]
         self.timings["build"] += time.perf_counter() - start
 
         views = []

@@ -55,6 +55,8 @@ def main() -> int:
     parser.add_argument("--test-shards", type=Path, default=None,
                         help="test shards scored instead of --shards/test (the same unseen pairs across probes)")
     parser.add_argument("--save", type=Path, default=None, help="write the final weights (a model file evaluate loads)")
+    parser.add_argument("--extra", action="append", default=[],
+                        help="NAME=DIR: a further packed split scored at every evaluation (e.g. the development set)")
     parser.add_argument("-S", "--set", action="append", default=[], help="params override key=value")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -76,6 +78,9 @@ def main() -> int:
     fixed = {"train": torch.utils.data.DataLoader(subset, batch_size=64),
              "val": make_loader(args.shards / "val", mcfg.image_size, 64, canonical=mcfg.canonical_inplane),
              "test": make_loader(args.test_shards or args.shards / "test", mcfg.image_size, 64, canonical=mcfg.canonical_inplane)}
+    for item in args.extra:
+        name, _, folder = item.partition("=")
+        fixed[name] = make_loader(Path(folder), mcfg.image_size, 64, canonical=mcfg.canonical_inplane)
     torch.manual_seed(cfg.seed)
     model = SACPose(mcfg, params.loss)
     optimizer = make_optimizer(model, cfg)

@@ -182,3 +182,51 @@ def test_lathe_part_is_a_surface_of_revolution_and_options_off_keep_assemblies()
     again = procedural.make_object("assembly", 0, "assembly_0002", assembly_mirror_p=0.0, assembly_lathe_p=0.0)
     assert np.array_equal(again.vertices, default.vertices)
     assert np.array_equal(again.visual.vertex_colors, default.visual.vertex_colors)
+
+
+def test_appearance_modes_keep_the_shape_and_colour_it_as_named():
+    reference = procedural.make_object("mug", 0, "mug_0004")
+    for mode in procedural.APPEARANCES:
+        mesh = procedural.make_object("mug", 0, "mug_0004", appearance={mode: 1.0})
+        np.testing.assert_array_equal(mesh.vertices, reference.vertices)  # one shape under every appearance
+        colours = np.unique(mesh.visual.vertex_colors, axis=0)
+        if mode == "plain":
+            assert len(colours) == 1
+        elif mode == "two_tone":
+            assert 1 <= len(colours) <= 2
+        else:
+            assert len(colours) > 10  # gradients, stripes or noise
+    # the parts mode alone (the default) is the original colouring, byte for byte
+    parts = procedural.make_object("mug", 0, "mug_0004", appearance={"parts": 1.0})
+    np.testing.assert_array_equal(parts.visual.vertex_colors, reference.visual.vertex_colors)
+    # a mix draws each object's mode from its own generator: both modes occur over a set
+    modes = set()
+    for i in range(30):
+        mesh = procedural.make_object("blob", 0, f"blob_{i:04d}", appearance={"plain": 1.0, "textured": 1.0})
+        modes.add(len(np.unique(mesh.visual.vertex_colors, axis=0)) == 1)
+    assert modes == {True, False}
+
+
+@pytest.mark.parametrize("family", ["blob", "vessel", "solid"])
+def test_shape_families_are_normalised_closed_enough_and_vary(family):
+    meshes = [procedural.make_object(family, 0, f"{family}_{i:04d}") for i in range(4)]
+    for mesh in meshes:
+        assert np.max(mesh.extents) == pytest.approx(1.0) and np.allclose(mesh.bounds.mean(axis=0), 0, atol=1e-9)
+        assert len(mesh.faces) < 20_000
+    extents = np.array([m.extents for m in meshes])
+    assert np.ptp(extents, axis=0).max() > 0.05  # the family's parameters change the proportions
+
+
+def test_shape_families_are_built_on_request_and_train_only(tmp_path):
+    from pipeline.meshsets import build_procedural
+    from pipeline.params import ShapeFamilies, SplitConfig
+    from pipeline.splits import make_split
+
+    config = MeshesConfig(categories=("mug", "chair", "blob", "vessel"), objects_per_category=3, assemblies=0,
+                          shape_families=ShapeFamilies(blob=4, vessel=2, solid=5))
+    rows = build_procedural(config, tmp_path)
+    assert sorted({r["category"] for r in rows}) == ["blob", "chair", "mug", "vessel"]  # solid not named: not built
+    assert sum(r["category"] == "blob" for r in rows) == 4
+    for seed in range(4):  # whichever category the draw holds out, never a training family
+        document = make_split(rows, SplitConfig(seed=seed, test_category_count=1))
+        assert document["splits"]["test"]["categories"] in (["chair"], ["mug"])

@@ -128,3 +128,19 @@ def test_lighting_ranges():
 def test_config_rejects_bad_ranges(kwargs, key):
     with pytest.raises(ValueError, match=key):
         RenderConfig(**kwargs)
+
+
+def test_fill_lights_and_gloss_leave_the_key_light_and_draw_from_their_own_stream():
+    def draw(**options):
+        key_rng, look_rng = np.random.default_rng([5, 1]), np.random.default_rng([5, 2])
+        return sample_lighting(key_rng, look_rng=look_rng, **options)
+
+    plain, lit = draw(), draw(fill_lights=3, gloss_p=1.0)
+    np.testing.assert_array_equal(plain.direction, lit.direction)
+    assert plain.intensity == lit.intensity and plain.fills == () and plain.roughness == 0.8
+    assert 0.15 <= lit.roughness <= 0.5
+    counts = {len(sample_lighting(np.random.default_rng(s), fill_lights=2, look_rng=np.random.default_rng(s + 100)).fills)
+              for s in range(20)}
+    assert counts == {0, 1, 2}
+    for direction, strength in lit.fills:
+        assert np.isclose(np.linalg.norm(direction), 1.0) and 0.2 * lit.intensity <= strength <= 0.6 * lit.intensity
