@@ -189,6 +189,7 @@ stages:
       - sacpose/config.py
       - pipeline/eval_sets.py
       - pipeline/pybullet_set.py
+      - pipeline/symmetry.py
       - pipeline/meshsets.py
       - pipeline/mesh_index.py
       - pipeline/procedural.py
@@ -233,6 +234,7 @@ stages:
       - pipeline/augment.py
       # real photographs (evaluate.linemod / evaluate.co3d): their readers and protocols. The
       # datasets themselves are params (their roots), not deps: DVC does not hash a user's download.
+      - pipeline/symmetry.py
       - pipeline/real_eval.py
       - pipeline/bop.py
       - pipeline/co3d.py

@@ -6,7 +6,8 @@ Each set (a name and a source: the generator under other settings, the pinned de
 ``pybullet_data``, a folder or a CSV manifest) is indexed and validated as the meshes stage does,
 rendered with the same ``render:`` settings and packed with the same ``pack:`` settings; every
 object is a test object. Writes ``OUT/<name>/test/`` (a packed split, what ``evaluate`` reads) and
-``OUT/<name>/index.parquet``. The work folder keeps meshes, downloads and finished renders between
+``OUT/<name>/index.parquet`` and ``OUT/<name>/symmetries.json`` (each object's appearance
+symmetries, for the error up to them: ``pipeline.symmetry``). The work folder keeps meshes, downloads and finished renders between
 runs, so an interrupted stage resumes and a new set renders alone.
 """
 from __future__ import annotations
@@ -20,17 +21,21 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pyarrow as pa
+from tqdm import tqdm
 
 from pipeline import pybullet_set
 from pipeline.cli import path_field, run_stage
 from pipeline.mesh_index import write_index
-from pipeline.meshsets import MeshSetError, build_index
+from pipeline.files import write_atomic
+from pipeline.meshsets import MeshSetError, build_index, load_normalized_parts
 from pipeline.pack import PackError, ViewSource, load_backgrounds, pack_split
 from pipeline.params import MeshesConfig, MeshSetSpec, Params, ShapeFamilies
 from pipeline.render_run import render_index
+from pipeline.symmetry import appearance_symmetries
 
 log = logging.getLogger("pipeline.eval_sets")
 SECTIONS = ("evaluate", "render", "pack")  # the params sections this stage reads (dvc.yaml: its params)
+SYMMETRIES = "symmetries.json"  # beside each set's test/: every object's appearance symmetries (pipeline.symmetry)
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,17 @@ def meshes_config(spec: MeshSetSpec, work: Path) -> MeshesConfig:
     if spec.source == "pybullet_data":
         return MeshesConfig(source=str(pybullet_set.fetch(work / "pybullet_data")))
     return MeshesConfig(source=spec.source)
+
+
+def object_symmetries(rows: list[dict], objects: dict[str, str]) -> dict[str, list[list[float]]]:
+    """{object id: its appearance symmetries as row-major 3x3 rotations (the identity first)}."""
+    out = {}
+    for row in tqdm([r for r in rows if r["object_id"] in objects], desc="symmetries", unit="obj", disable=None):
+        parts = load_normalized_parts(row["mesh_path"], row["transform"])
+        out[row["object_id"]] = [[round(float(v), 6) for v in S.reshape(-1)] for S in appearance_symmetries(parts)]
+    symmetric = sum(len(s) > 1 for s in out.values())
+    log.info("symmetries: %d of %d objects look the same under some rotation", symmetric, len(out))
+    return out
 
 
 def build_set(spec: MeshSetSpec, params: Params, out: Path, work: Path) -> dict:
@@ -70,6 +86,7 @@ def build_set(spec: MeshSetSpec, params: Params, out: Path, work: Path) -> dict:
     test = pack_split("test", objects, ViewSource.open(set_work / "views"), params.pack, staging / "test",
                       load_backgrounds(params.pack.background_dir), digest)
     write_index(pa.Table.from_pylist(table.to_pylist(), schema=table.schema), staging / "index.parquet")
+    write_atomic(staging / SYMMETRIES, (json.dumps(object_symmetries(rows, objects), indent=0) + "\n").encode())
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)
     counts = test["counts"]

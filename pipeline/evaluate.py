@@ -75,14 +75,40 @@ class MethodResult:
     extra: dict = field(default_factory=dict)
 
 
-def ground_truth(dataset: PairDataset) -> np.ndarray:
-    """(P, 3, 3) dR of every pair, with the stored perturbations folded in (as the model sees it)."""
-    out = np.empty((len(dataset), 3, 3))
+def camera_rotations(dataset: PairDataset) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3, 3) x 2: each pair's query and reference camera rotations, their in-plane turns folded in."""
+    R_q, R_r = np.empty((len(dataset), 3, 3)), np.empty((len(dataset), 3, 3))
     for i in range(len(dataset)):
         p_query, p_ref = dataset.perturbations(i)
-        R_q = fold_inplane(dataset.view_R[dataset.pairs["query"][i]], p_query.theta_deg)
-        R_r = fold_inplane(dataset.view_R[dataset.pairs["ref"][i]], p_ref.theta_deg)
-        out[i] = R_r @ R_q.T
+        R_q[i] = fold_inplane(dataset.view_R[dataset.pairs["query"][i]], p_query.theta_deg)
+        R_r[i] = fold_inplane(dataset.view_R[dataset.pairs["ref"][i]], p_ref.theta_deg)
+    return R_q, R_r
+
+
+def ground_truth(dataset: PairDataset) -> np.ndarray:
+    """(P, 3, 3) dR of every pair, with the stored perturbations folded in (as the model sees it)."""
+    R_q, R_r = camera_rotations(dataset)
+    return R_r @ R_q.transpose(0, 2, 1)
+
+
+def symmetry_breakdown(split_dir: Path, rows: list[dict], params: Params) -> dict:
+    """Per method: the error up to each object's appearance symmetries (the set's ``symmetries.json``),
+    over the set and per category, and how many objects have a symmetry."""
+    from pipeline.symmetry import symmetric_error_deg
+
+    symmetries = {k: np.asarray(v).reshape(-1, 3, 3) for k, v in
+                  json.loads((split_dir.parent / "symmetries.json").read_text()).items()}
+    dataset = PairDataset(split_dir, SIFT_SIZE, augment=False, seed=params.pack.seed)
+    _, R_ref = camera_rotations(dataset)
+    index = {int(pid): i for i, pid in enumerate(dataset.pairs["pair_id"])}
+    thresholds = params.evaluate.thresholds_deg
+    out = {"symmetric_objects": sum(len(s) > 1 for s in symmetries.values()), "objects": len(symmetries)}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        errors = np.array([symmetric_error_deg(np.reshape(r["dR_pred"], (3, 3)), np.reshape(r["dR_gt"], (3, 3)),
+                                               R_ref[index[r["pair_id"]]], symmetries[r["object_id"]]) for r in mine])
+        out[method] = {**summarise_errors(errors, thresholds),
+                       "per_category": per_group(errors, [r["category"] for r in mine], thresholds)}
     return out
 
 
@@ -282,6 +308,10 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
         report[spec.name], breakdown[spec.name], curves, set_rows = evaluate_split(
             split_dir, models, params, device, params.evaluate.val_baselines)
         rows += [{**row, "split": spec.name} for row in set_rows]
+        if (split_dir.parent / "symmetries.json").is_file():  # the error up to symmetries beside the plain one
+            breakdown[spec.name]["up_to_symmetry"] = symmetric = symmetry_breakdown(split_dir, set_rows, params)
+            for method in report[spec.name]:
+                report[spec.name][method]["mae_sym_deg"] = symmetric[method]["mae_deg"]
         write_plots(spec.name, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[spec.name].items():
             log.info("%s %-8s pairs %d  mAE %.1f  Acc@30 %.3f", spec.name, method, summary["pairs"],

@@ -60,6 +60,10 @@ def test_evaluate_scores_each_set_as_its_own_section(built, tmp_path):
     assert list(report) == ["test", "val", "plain_mugs"]
     assert list(report["plain_mugs"]) == ["sacpose", "identity", "canonical"]
     assert report["plain_mugs"]["sacpose"]["pairs"] == 12
+    symmetric = json.loads(paths.breakdown.read_text())["plain_mugs"]["up_to_symmetry"]
+    assert symmetric["objects"] == 4 and set(symmetric["sacpose"]["per_category"]) == {"chair", "mug"}
+    for method in ("sacpose", "identity", "canonical"):  # the least error over the symmetries: never above
+        assert report["plain_mugs"][method]["mae_sym_deg"] <= report["plain_mugs"][method]["mae_deg"] + 1e-9
     import pyarrow.parquet as pq
     rows = pq.read_table(paths.predictions).to_pylist()
     assert sum(r["split"] == "plain_mugs" and r["method"] == "sacpose" for r in rows) == 12
