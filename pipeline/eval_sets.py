@@ -75,7 +75,11 @@ def build_set(spec: MeshSetSpec, params: Params, out: Path, work: Path) -> dict:
         rows = [r for r in rows if r["category"] in spec.categories]
     if not rows:
         raise MeshSetError(f"evaluate.mesh_sets {spec.name}: no usable object")
-    summary, manifest = render_index(rows, params.render, set_work / "views")
+    render = params.render
+    if render.backend == "views_release":  # imported renders exist for the main set only: these are drawn
+        log.info("%s: render.backend is views_release; rendering this set with pyrender", spec.name)
+        render = replace(render, backend="pyrender")
+    summary, manifest = render_index(rows, render, set_work / "views")
     log.info("%s: %d objects rendered now, %d already done, %d rejected", spec.name, summary.rendered,
              summary.skipped, manifest["rejected"])
     objects = {s["object_id"]: s["category"] for s in manifest["shards"]}

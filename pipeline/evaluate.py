@@ -42,6 +42,7 @@ from sacpose.baselines import SiftBaseline
 from sacpose.geometry import angular_error_deg
 from sacpose.metrics import accuracy_curve, per_angle_bin, per_group, summarise_errors
 from sacpose.checkpoint import load_model
+from sacpose.confidence import Calibration, auroc, reliability
 from sacpose.model import SACPose
 from sacpose.preprocess import fold_inplane, prepare_view
 from sacpose.training import resolve_device, rotation_errors
@@ -167,7 +168,8 @@ def run_sift(dataset: PairDataset, seed: int, workers: int = 0, solve=sift_pairs
     return MethodResult(dR, fallbacks=sum(p[1] for p in parts), seconds=time.perf_counter() - start)
 
 
-def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device) -> MethodResult:
+def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.device,
+              calibration: Calibration | None = None) -> MethodResult:
     loader = make_loader(split_dir, model.cfg.image_size, params.train.batch_size, workers=0, seed=params.pack.seed,
                          rank=0, world_size=1, canonical=model.cfg.canonical_inplane)
     start = time.perf_counter()
@@ -178,7 +180,10 @@ def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.dev
     dR = result["dR_pred"][order]
     if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the images as given
         dR = np.stack([CANONICAL.unfold(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
-    return MethodResult(dR, confidence=result["confidence"][order], seconds=time.perf_counter() - start)
+    # the reported confidence: P(error < 30 deg) from the answers' spread where the model file is
+    # calibrated, else the mean keypoint confidence
+    confidence = calibration.probability(result["spread_deg"]) if calibration is not None else result["confidence"]
+    return MethodResult(dR, confidence=confidence[order], seconds=time.perf_counter() - start)
 
 
 def run_canonical(dataset: PairDataset) -> MethodResult:
@@ -202,7 +207,7 @@ def predict_methods(split_dir: Path, models: dict[str, SACPose], params: Params,
     dR_gt = ground_truth(dataset)
     methods: dict[str, MethodResult] = {}
     for method, model in models.items():
-        methods[method] = run_model(model, split_dir, params, device)
+        methods[method] = run_model(model, split_dir, params, device, model.calibration)
     if "identity" in baselines:
         methods["identity"] = MethodResult(np.broadcast_to(np.eye(3), dR_gt.shape).copy())
     if "canonical" in baselines:
@@ -229,6 +234,9 @@ def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, 
         log.info("%s %s: %d pairs in %.1f s", name, method, len(dR_gt), result.seconds)  # timing: log, not metrics
         errors = score(dR_gt, result.dR)
         report[method] = summarise_errors(errors, thresholds)
+        if result.confidence is not None and np.isfinite(result.confidence).all():  # does it predict the error?
+            report[method]["auroc30"] = auroc(result.confidence, errors < 30.0)
+            breakdown.setdefault("reliability30", {})[method] = reliability(result.confidence, errors < 30.0)
         breakdown[method] = {"per_category": per_group(errors, categories, thresholds),
                              "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
                              "fallback_pairs": result.fallbacks}

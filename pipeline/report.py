@@ -182,6 +182,31 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
     return path
 
 
+def reliability_plot(report: dict, breakdown: dict, out: Path, method: str = "sacpose") -> Path | None:
+    """The model's confidence (P(error < 30 deg)) against what happened, per split and mesh set, with each AUROC."""
+    sections = {name: part["reliability30"][method] for name, part in breakdown.items()
+                if isinstance(part, dict) and method in part.get("reliability30", {})}
+    if not sections:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axis = plt.subplots(figsize=(5, 4.5))
+    axis.plot([0, 1], [0, 1], color="grey", lw=1, ls="--")
+    for name, bins in sections.items():
+        score = report.get(name, {}).get(method, {}).get("auroc30")
+        axis.plot([b["predicted"] for b in bins], [b["observed"] for b in bins], marker="o",
+                  label=f"{name} (AUROC {score:.2f})" if score is not None else name)
+    axis.set(xlabel="confidence: predicted P(error < 30 deg)", ylabel="observed share of errors < 30 deg",
+             xlim=(0, 1), ylim=(0, 1), title="reliability of the confidence")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
 @dataclass(frozen=True)
 class ReportPaths:
     """What the report stage reads and writes (dvc.yaml's command passes each)."""
@@ -212,6 +237,9 @@ def run(params: Params, paths: ReportPaths) -> Path:
     curve = learning_curve(paths.live_plots, params.train.log_every_steps, paths.out / "learning_curve.png")
     if curve is not None:
         images["learning curve: training pairs and validation, mAE per epoch"] = curve
+    reliability = reliability_plot(report, breakdown, paths.out / "reliability.png")
+    if reliability is not None:
+        images["confidence against the observed rate of errors under 30 deg, per split and mesh set"] = reliability
     method = "sacpose" if "sacpose" in report.get("test", {}) else next(iter(report.get("test", {"identity": 0})))
     for category, path in qualitative(dataset, predictions, method, paths.out).items():
         images[f"{category}: best, median and worst pair ({method})"] = path

@@ -27,8 +27,9 @@ from pipeline.files import write_atomic
 from pipeline.loader import augment_options, make_loader
 from pipeline.params import Params, section_digest
 from sacpose.checkpoint import save_model
+from sacpose.confidence import Calibration, auroc, fit_calibration
 from sacpose.model import SACPose
-from sacpose.training import distributed_context, load_checkpoint, seed_everything, train
+from sacpose.training import distributed_context, load_checkpoint, rotation_errors, seed_everything, train
 
 log = logging.getLogger("pipeline.train")
 SECTIONS = ("model", "loss", "train")  # the params sections this stage reads (dvc.yaml: its params)
@@ -103,6 +104,18 @@ def build_model(params: Params) -> SACPose:
     return SACPose(params.model, params.loss)
 
 
+def calibrate_confidence(model: SACPose, val_loader) -> Calibration | None:
+    """P(error < 30 deg) from the spread of the model's test-time answers, fitted on the validation subset."""
+    if val_loader is None or model.cfg.test_time_views == "given":
+        return None
+    scored = rotation_errors(model, val_loader, next(model.parameters()).device)
+    calibration = fit_calibration(scored["spread_deg"], scored["error_deg"])
+    log.info("confidence: P(error < 30) = sigmoid(%.3f %+.3f log(1 + spread)) on %d validation pairs (AUROC %.3f)",
+             calibration.a, calibration.b, calibration.pairs,
+             auroc(calibration.probability(scored["spread_deg"]), scored["error_deg"] < 30) or float("nan"))
+    return calibration
+
+
 def run(params: Params, paths: TrainPaths) -> SACPose:
     cfg = params.train
     rank, world = distributed_context()
@@ -129,6 +142,7 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
         # The commit goes beside the model, not into it: the same code and data must give the same
         # bytes whatever commit they were run from (a README edit must not change dvc.lock).
         digest = split_digest(paths.split)
+        model.calibration = calibrate_confidence(model, val_loader)
         save_model(paths.model, model, to_mapping(params), split_digest=digest)
         write_atomic(paths.provenance, json.dumps({"code_version": code_version(), "split_digest": digest},
                                                   indent=1).encode())

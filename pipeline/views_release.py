@@ -41,6 +41,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from pipeline.files import write_atomic
+from pipeline.shards import DEPTH_SCALE
 from pipeline.render_units import ObjectResult, ObjectTask, write_reject
 from pipeline.views import VIEW_SCHEMA, decode_mask, decode_rgb, encode_png, read_views, shard_bytes, shard_path
 from render.camera import intrinsics
@@ -53,6 +54,7 @@ SOURCE_PREFIX = "views_release:"  # source_path of the index rows of a views_rel
 BLENDER_TO_OPENCV = np.diag([1.0, -1.0, -1.0])  # flips camera y and z: Blender (y up, -z forward) -> OpenCV
 ROTATION_TOLERANCE = 1e-3
 ALPHA_OBJECT = 128  # alpha at or above: object pixel (half coverage or more)
+DEPTH_MIN_IOU = 0.9  # the mesh's silhouette must match a render's mask this well for its depth to be kept
 VIEW_FILE = re.compile(r"(\d+)\.(png|npy)")
 
 
@@ -216,11 +218,43 @@ def read_folder(folder: Path) -> list[tuple[int, np.ndarray, np.ndarray, np.ndar
     return views
 
 
-def encode_imported(task: ObjectTask, views, config: RenderConfig) -> pa.Table:
-    """The Arrow table of one folder's views, in the render stage's :data:`VIEW_SCHEMA`."""
+def object_mesh(folder: Path) -> Path | None:
+    """The object's mesh beside its renders (Objaverse's ``<uid>.glb``, or any one mesh file), or None."""
+    meshes = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".glb", ".gltf", ".obj", ".ply"))
+    preferred = [p for p in meshes if p.stem == folder.name]
+    return (preferred or meshes or [None])[0]
+
+
+def rendered_depths(renderer_for, mesh_path: Path, views, config: RenderConfig) -> list[np.ndarray] | None:
+    """Depth (H, W) per view of the object's mesh, normalised as Zero123's script normalises the scene
+    (bounding-box centre at the origin, longest side 1) and drawn at each stored pose; None (logged)
+    when its silhouettes do not match the renders' masks (another normalisation, or another object)."""
+    from pipeline.meshsets import load_normalized_parts, load_mesh, normalising_transform
+    from render.camera import Camera
+    from render.lighting import DEFAULT_LIGHTING
+
+    parts = load_normalized_parts(mesh_path, normalising_transform(load_mesh(mesh_path)))
+    depths = []
+    for number, image, R, t in views:
+        size = image.shape[0]
+        camera = Camera(K=intrinsics(size, config.hfov_deg), R=R, t=t, image_size=size)
+        (view,) = renderer_for(size).render(parts, [camera], DEFAULT_LIGHTING)
+        mask = image[..., 3] >= ALPHA_OBJECT
+        iou = (mask & view.mask).sum() / max(1, (mask | view.mask).sum())
+        if iou < DEPTH_MIN_IOU:
+            log.warning("%s: view %d's mesh silhouette overlaps the render's mask by IoU %.2f (< %.2f): "
+                        "no depth for this object", mesh_path, number, iou, DEPTH_MIN_IOU)
+            return None
+        depths.append(np.where(mask, view.depth, 0.0))  # depth where the render shows the object
+    return depths
+
+
+def encode_imported(task: ObjectTask, views, config: RenderConfig, depths: list[np.ndarray] | None = None) -> pa.Table:
+    """The Arrow table of one folder's views, in the render stage's :data:`VIEW_SCHEMA`; ``depths`` (one
+    per view, world units) are stored as the render stores its own."""
     columns: dict[str, list] = defaultdict(list)
     level = config.png_compression
-    for number, image, R, t in views:
+    for i, (number, image, R, t) in enumerate(views):
         alpha = image[..., 3]
         bgr = np.ascontiguousarray(image[..., :3])
         # the renderers' background is black; stray colour would widen pack's crop box
@@ -237,19 +271,35 @@ def encode_imported(task: ObjectTask, views, config: RenderConfig) -> pa.Table:
         columns["cam_pos"].append((-R.T @ t).tolist())
         columns["K"].append(intrinsics(size, config.hfov_deg).reshape(-1).tolist())
         columns["mask_area"].append(int(mask.sum()))
-        columns["depth_png"].append(None)
+        if depths is None:
+            columns["depth_png"].append(None)
+        else:
+            depth = np.clip(np.round(depths[i] * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+            columns["depth_png"].append(encode_png(depth, level))
     return pa.table(columns, schema=VIEW_SCHEMA)
 
 
-def import_object(task: ObjectTask, config: RenderConfig, out_dir: Path) -> ObjectResult:
-    """Read, convert and write one uid folder's shard; a bad folder is a written reject."""
+def import_object(task: ObjectTask, config: RenderConfig, out_dir: Path, depth_renderer=None) -> ObjectResult:
+    """Read, convert and write one uid folder's shard; a bad folder is a written reject.
+
+    ``depth_renderer`` (image size -> a renderer of that size, made when first needed) draws the depth
+    of the object's mesh at every stored pose where the folder holds the mesh (``render.save_depth``)."""
     timings: dict[str, float] = {}
     try:
         start = time.perf_counter()
         views = read_folder(Path(task.mesh_path))
         timings["read"] = time.perf_counter() - start
+        depths = None
+        mesh_path = object_mesh(Path(task.mesh_path)) if config.save_depth and depth_renderer is not None else None
+        if mesh_path is not None:
+            start = time.perf_counter()
+            try:
+                depths = rendered_depths(depth_renderer, mesh_path, views, config)
+            except Exception as err:  # noqa: BLE001 - a mesh that does not load costs its depth, not its views
+                log.warning("%s: no depth (%s: %s)", mesh_path, type(err).__name__, str(err)[:200])
+            timings["depth"] = time.perf_counter() - start
         start = time.perf_counter()
-        table = encode_imported(task, views, config)
+        table = encode_imported(task, views, config, depths)
         data = shard_bytes(table, task)
         timings["encode"] = time.perf_counter() - start
         start = time.perf_counter()
@@ -271,12 +321,21 @@ def import_worker_main(conn, config: RenderConfig, out_dir: str, threads: int) -
     cv2.setNumThreads(1)  # one folder per process at a time; the pool is the parallelism
     name = worker_name()
     conn.send(("ready", ("", name)))  # no render device
+    renderers: dict[int, Any] = {}
+
+    def depth_renderer(size: int):  # a GL context only in a worker that meets a folder with its mesh
+        if size not in renderers:
+            from dataclasses import replace
+            from render.pyrender_backend import PyrenderRenderer
+            renderers[size] = PyrenderRenderer(replace(config, backend="pyrender", save_depth=True, image_size=size))
+        return renderers[size]
+
     try:
         while True:
             task = conn.recv()
             if task is None:
                 break
-            result = import_object(task, config, Path(out_dir))
+            result = import_object(task, config, Path(out_dir), depth_renderer)
             result.worker = name
             conn.send(("result", result))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):

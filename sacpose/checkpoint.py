@@ -16,13 +16,15 @@ from typing import Any
 import torch
 
 from .config import LossConfig, ModelConfig
+from .confidence import Calibration
 from .model import SACPose
 
 FORMAT_VERSION = 1
 # Fields added after files of this version were written, with the value that builds those files'
 # models (a field's default may since have changed: model.match_grid defaults to 8 now).
 FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0, "svd_centre": False, "fine_depth": 0, "matcher": "softmax",
-                                    "match_context": False},
+                                    "match_context": False, "test_time_views": "given", "triangulate_iters": 0,
+                                    "triangulate_train": False, "refine_grid": 0},
                       LossConfig: {"matchability_weight": 0.0}}
 
 
@@ -46,6 +48,8 @@ def save_model(path: Path, model: SACPose, params: dict, **meta: Any) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    if model.calibration is not None:
+        meta = {"confidence_calibration": model.calibration.to_dict(), **meta}
     torch.save({"version": FORMAT_VERSION, "model": model.state_dict(), "params": params, **meta}, tmp)
     os.replace(tmp, path)
 
@@ -74,5 +78,7 @@ def load_model(path: Path, device: torch.device | str = "cpu") -> tuple[SACPose,
         model.load_state_dict(state["model"])
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit the stored model config: {err}") from None
+    if state.get("confidence_calibration"):
+        model.calibration = Calibration(**state["confidence_calibration"])
     meta = {k: v for k, v in state.items() if k != "model"}
     return model.to(device).eval(), meta

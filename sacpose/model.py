@@ -21,6 +21,7 @@ import torch.nn as nn
 from .backbone import ViTBackbone, load_croco_weights
 from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
+from .confidence import Calibration, answer_spread_deg
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
 from .refine import SubCellRefinement
@@ -41,6 +42,7 @@ class SACPose(nn.Module):
     def __init__(self, cfg: ModelConfig = ModelConfig(), loss: LossConfig = LossConfig()):
         super().__init__()
         self.cfg, self.loss_cfg = cfg, loss
+        self.calibration: Calibration | None = None  # spread of the answers -> P(error < 30 deg); set after training
         if loss.geometry_weight > 0 and (cfg.points == "ray" or cfg.regression != "correspondence"
                                          or cfg.keypoints == "random"):
             raise ValueError("loss.geometry_weight > 0 needs model.points=object or match, model.regression=correspondence "
@@ -136,6 +138,8 @@ class SACPose(nn.Module):
                 confidences.append(out["confidence"].mean(-1).reshape(-1, B))
         rotations = torch.cat(rotations)  # (V, B, 3, 3)
         result = {"dR": rotations[0] if len(rotations) == 1 else chordal_mean(rotations)}
+        if len(rotations) > 1:  # how far the answers scatter: what the calibrated confidence reads
+            result["spread_deg"] = answer_spread_deg(rotations, result["dR"])  # (B,)
         if confidences:
             result["confidence"] = torch.cat(confidences).mean(0)  # (B,)
         return result

@@ -39,7 +39,10 @@ class InputError(ValueError):
 @dataclass(frozen=True)
 class Prediction:
     dR: np.ndarray          # (3, 3)
-    confidence: float       # mean keypoint confidence in (0, 1); NaN without confidences
+    # P(error < 30 deg) from the spread of the test-time answers where the model file is calibrated,
+    # else the mean keypoint confidence in (0, 1); NaN without either
+    confidence: float
+    spread_deg: float = float("nan")  # how far the test-time answers scatter (NaN with one answer)
 
     def as_dict(self) -> dict:
         R = torch.from_numpy(self.dR)
@@ -48,7 +51,7 @@ class Prediction:
         angle = float(np.linalg.norm(rotvec))
         axis = (rotvec / angle).tolist() if angle > 1e-12 else [0.0, 0.0, 1.0]
         return {"dR": self.dR.tolist(), "quaternion_wxyz": quaternion, "axis": axis,
-                "angle_deg": float(np.degrees(angle)), "confidence": self.confidence}
+                "angle_deg": float(np.degrees(angle)), "confidence": self.confidence, "spread_deg": self.spread_deg}
 
 
 def read_rgba(image_path: Path, mask_path: Path | None = None) -> np.ndarray:
@@ -110,9 +113,12 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
     query, _ = model_inputs(query_rgba, size, turns[0])
     ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model.estimate(query[None], ref[None])
-    confidence = out.get("confidence")
-    return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns),
-                      float(confidence.mean()) if confidence is not None else float("nan"))
+    spread = float(out["spread_deg"][0]) if "spread_deg" in out else float("nan")
+    if model.calibration is not None and "spread_deg" in out:
+        confidence = float(model.calibration.probability(spread))
+    else:
+        confidence = float(out["confidence"].mean()) if "confidence" in out else float("nan")
+    return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns), confidence, spread)
 
 
 def draw_overlay(query_rgba: np.ndarray, ref_rgba: np.ndarray, dR: np.ndarray, size: int = 224) -> np.ndarray:
@@ -132,7 +138,8 @@ def _print_human(result: dict) -> None:
         print("  [" + ", ".join(f"{v: .6f}" for v in row) + "]")
     print("quaternion (w, x, y, z): " + ", ".join(f"{v:.6f}" for v in result["quaternion_wxyz"]))
     print(f"axis-angle: {result['angle_deg']:.2f} deg about [" + ", ".join(f"{v:.4f}" for v in result["axis"]) + "]")
-    print(f"mean confidence: {result['confidence']:.3f}")
+    print(f"confidence: {result['confidence']:.3f} (P(error < 30 deg) where the model file is calibrated; "
+          f"test-time answers spread {result['spread_deg']:.1f} deg)")
 
 
 def run_pairs(model: SACPose, pairs_csv: Path, out_csv: Path | None) -> int:

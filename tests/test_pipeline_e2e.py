@@ -32,6 +32,9 @@ TINY = {
     "pack": {"train_pairs_per_object": 4, "eval_pairs_per_object": 3, "min_mask_px": 10},
     "model": TINY_SIZES,  # params.yaml's model at the smallest size
     "train": {"epochs": 2, "batch_size": 4, "max_steps": 3, "warmup_steps": 0, "log_every_steps": 1},
+    # one extra mesh set (evaluate.mesh_sets): the unseen category again, one flat colour per object
+    "evaluate": {"mesh_sets": [{"name": "lamp_plain", "source": "procedural", "categories": ["lamp", "mug"],
+                                "objects_per_category": 2, "appearance": {"parts": 0.0, "plain": 1.0}}]},
 }
 
 
@@ -96,11 +99,15 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
     assert ran_stages(output) == STAGES
     report = json.loads((workdir / "metrics" / "eval.json").read_text())
     breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
-    assert set(report) == {"test", "val"} == set(breakdown)
+    assert set(report) == {"test", "val", "lamp_plain"} == set(breakdown)
+    headline = {"pairs", "mae_deg", "median_deg", "acc15", "acc30"}
+    assert set(report["test"]["sacpose"]) == headline | {"auroc30"}  # the calibrated confidence's AUROC
+    assert set(report["lamp_plain"]["sacpose"]) == headline | {"auroc30", "mae_sym_deg"}
+    assert report["lamp_plain"]["sacpose"]["pairs"] == 4 * 3  # every object of the extra set a test object
     for method in ("sacpose", "identity", "canonical", "sift"):
         summary = report["test"][method]
         assert summary["pairs"] > 0
-        assert set(summary) == {"pairs", "mae_deg", "median_deg", "acc15", "acc30"}  # headline numbers only
+        assert headline <= set(summary) <= headline | {"auroc30"}  # headline numbers only
         assert list(breakdown["test"][method]["per_category"]) == ["lamp"]  # only the unseen category is tested
     assert (workdir / "models" / "sacpose.pt").is_file()
     # every figure follows from the per-pair predictions, recomputed here with plain numpy

@@ -131,7 +131,8 @@ def scored(rendered, tmp_path_factory):
     params = parse_params({
         "model": to_mapping(TINY), "train": {"batch_size": 8, "device": "cpu"},
         "evaluate": {"linemod": {"root": str(base / "lm"), "objects": ["1", "2", "3"], "pairs_per_object": 6},
-                     "co3d": {"root": str(base / "co3d"), "categories": ["car", "mug"], "pairs_per_sequence": 5}}})
+                     "co3d": {"root": str(base / "co3d"), "categories": ["car", "mug"], "pairs_per_sequence": 5},
+                     "mesh_sets": []}})
     save_model(base / "sacpose.pt", model, {"model": to_mapping(TINY), "loss": to_mapping(TINY_LOSS)})
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(base)

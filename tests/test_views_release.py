@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -290,3 +291,33 @@ def test_resume_after_kill_imports_only_missing_folders(tmp_path):
         {p.name: sha256_file(p) for p in reference.glob("views-*.arrow")}
     assert manifest == json.loads((reference / "manifest.json").read_text())
     assert not list(out.glob(".*tmp*"))
+
+
+def test_imported_renders_get_depth_from_the_mesh_beside_them(tmp_path):
+    """Objaverse ships each object's .glb beside Zero123's renders: the import draws its depth at every stored
+    pose, so training on them gets the same surface-point targets as on the project's renders."""
+    from pipeline.views import decode_depth
+
+    mesh_rows = build_index(MeshesConfig(objects_per_category=1, categories=("mug", "chair")),
+                            tmp_path / "meshes").to_pylist()
+    original = tmp_path / "views"
+    render_index(mesh_rows, replace(RENDER, save_depth=True), original, progress=False)
+    root, lvis = tmp_path / "views_release", tmp_path / "lvis.json"
+    export_views_release(original, root, lvis)
+    by_id = {r["object_id"]: r for r in mesh_rows}
+    shutil.copy(by_id["mug_0000"]["mesh_path"], root / "mug_0000" / "mug_0000.glb")
+    shutil.copy(by_id["mug_0000"]["mesh_path"], root / "chair_0000" / "chair_0000.glb")  # the wrong object
+    imported = tmp_path / "imported"
+    summary, _ = render_index(imported_index(root, lvis), IMPORT, imported, progress=False)
+    assert summary.rendered == 2
+    before = {(r["object_id"], r["view"]): r for r in read_views(original).to_pylist()}
+    after = read_views(imported).to_pylist()
+    mug = [r for r in after if r["object_id"] == "mug_0000"]
+    assert len(mug) == 8 and all(r["depth_png"] is not None for r in mug)
+    for record in mug:
+        depth, reference = decode_depth(record["depth_png"]), decode_depth(before[("mug_0000", record["view"])]["depth_png"])
+        mask = decode_mask(record["mask_png"])
+        assert np.abs(depth - reference)[mask].max() <= 2e-3  # within 2 mm of the render's own depth
+        assert (depth[~mask] == 0).all()
+    # a mesh whose silhouettes do not match the renders gives no depth rather than a wrong one
+    assert all(r["depth_png"] is None for r in after if r["object_id"] == "chair_0000")
