@@ -234,12 +234,14 @@ def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, 
         log.info("%s %s: %d pairs in %.1f s", name, method, len(dR_gt), result.seconds)  # timing: log, not metrics
         errors = score(dR_gt, result.dR)
         report[method] = summarise_errors(errors, thresholds)
-        if result.confidence is not None and np.isfinite(result.confidence).all():  # does it predict the error?
+        confident = result.confidence is not None and np.isfinite(result.confidence).all()
+        if confident:  # does the confidence predict the error?
             report[method]["auroc30"] = auroc(result.confidence, errors < 30.0)
-            breakdown.setdefault("reliability30", {})[method] = reliability(result.confidence, errors < 30.0)
         breakdown[method] = {"per_category": per_group(errors, categories, thresholds),
                              "per_angle_bin": per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg, thresholds),
                              "fallback_pairs": result.fallbacks}
+        if confident:
+            breakdown[method]["reliability30"] = reliability(result.confidence, errors < 30.0)
         curves[method] = (accuracy_curve(errors), per_angle_bin(errors, gt_angle, params.evaluate.angle_bin_deg))
         for i in range(len(dataset)):
             rows.append({"split": name, "method": method, "pair_id": int(dataset.pairs["pair_id"][i]),

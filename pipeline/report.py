@@ -184,8 +184,8 @@ figure{{display:inline-block;margin:1em;vertical-align:top}}img{{max-width:900px
 
 def reliability_plot(report: dict, breakdown: dict, out: Path, method: str = "sacpose") -> Path | None:
     """The model's confidence (P(error < 30 deg)) against what happened, per split and mesh set, with each AUROC."""
-    sections = {name: part["reliability30"][method] for name, part in breakdown.items()
-                if isinstance(part, dict) and method in part.get("reliability30", {})}
+    sections = {name: part[method]["reliability30"] for name, part in breakdown.items()
+                if isinstance(part.get(method), dict) and "reliability30" in part[method]}
     if not sections:
         return None
     import matplotlib

@@ -122,7 +122,10 @@ def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_i
     for split in report:
         assert list(report[split]) == list(breakdown[split])
         for method, summary in report[split].items():
-            assert list(summary) == ["pairs", "mae_deg", "median_deg", "acc15", "acc30"]
-            assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs"}
+            # the model's confidence is scored beside its errors (AUROC here, reliability bins in the breakdown)
+            scored = ["auroc30"] if method == "sacpose" else []
+            assert list(summary) == ["pairs", "mae_deg", "median_deg", "acc15", "acc30"] + scored
+            assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs"} | (
+                {"reliability30"} if scored else set())
             per_category = breakdown[split][method]["per_category"]
             assert sum(c["pairs"] for c in per_category.values()) == summary["pairs"]

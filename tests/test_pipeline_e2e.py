@@ -24,7 +24,7 @@ from tests.tiny import TINY_SIZES
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ["meshes", "split", "render", "pack", "train", "evaluate", "report"]
+STAGES = ["meshes", "split", "render", "pack", "train", "eval_sets", "evaluate", "report"]
 TINY = {
     "meshes": {"objects_per_category": 2, "categories": ["car", "chair", "lamp", "mug"]},
     "render": {"image_size": 64, "views_per_object": 6, "workers": 1},
@@ -200,7 +200,8 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
             mesh.export(root / category / f"{category}{i}.{ext}")
     output = dvc(workdir, "exp", "run", "-n", "external", "-S", f"meshes.source={root}",
                  "-S", "meshes.categories=[]", "-S", "split.test_categories=[cone]")
-    assert ran_stages(output) == STAGES
+    # the extra mesh sets do not depend on the main set: eval_sets stays as it was
+    assert ran_stages(output) == [s for s in STAGES if s != "eval_sets"]
     shown = dvc(workdir, "exp", "show", "--json")
     assert "external" in shown and str(root) in shown
     # the experiment's commit holds its metrics (git-tracked, cache: false), so exp show has numbers
@@ -307,6 +308,6 @@ def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
     assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
     with (workdir / "render" / "camera.py").open("a") as handle:
         handle.write("\n# a change to the render library\n")
-    # render reruns, and meshes (views_release, which it can run, reads render.camera); their
-    # outputs come out byte-identical, so DVC stops there
-    assert ran_stages(dvc(workdir, "repro")) == ["meshes", "render"]
+    # render reruns, and meshes (views_release, which it can run, reads render.camera) and eval_sets;
+    # their outputs come out byte-identical, so DVC stops there
+    assert ran_stages(dvc(workdir, "repro")) == ["meshes", "render", "eval_sets"]

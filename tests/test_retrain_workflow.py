@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "tests" / "retrain_scenario.py"
-STAGES = ["meshes", "split", "render", "pack", "train", "evaluate", "report"]  # dvc.yaml: render reads the split
+STAGES = ["meshes", "split", "render", "pack", "train", "eval_sets", "evaluate", "report"]  # dvc.yaml: render reads the split
 
 
 def _can_isolate() -> str:
@@ -100,14 +100,14 @@ def test_learning_rate_change_reruns_train_evaluate_report_only(runs):
     run = by_name["lr"]
     assert run["exit"] == 0, run["output"][-3000:]
     assert executed(run) == ["train", "evaluate", "report"]
-    assert restored(run) == ["meshes", "split", "render", "pack"]
+    assert restored(run) == ["meshes", "split", "render", "pack", "eval_sets"]
 
 
 def test_a_mesh_added_to_the_tracked_set_reruns_meshes_and_what_follows(runs):
     _, by_name = runs
     run = by_name["mesh"]
     assert run["exit"] == 0, run["output"][-3000:]
-    assert executed(run) == STAGES
+    assert executed(run) == [s for s in STAGES if s != "eval_sets"]  # the extra sets do not read the main one
     assert "7 objects in 3 categories" in step(run, "Reproduce")["log"]
 
 
