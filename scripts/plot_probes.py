@@ -28,10 +28,13 @@ def main() -> int:
     parser.add_argument("probes", nargs="+", type=Path)
     parser.add_argument("--out", type=Path, default=Path("docs/probes_curves.png"))
     parser.add_argument("--x", choices=("step", "pairs"), default="step")
+    parser.add_argument("--splits", default="train,val,test",
+                        help="comma-separated curve keys to plot, one panel each (e.g. val,test,dev,plain)")
     args = parser.parse_args()
+    splits = args.splits.split(",")
     from pipeline.params import load_params
     default_batch = load_params(Path(__file__).resolve().parents[1] / "params.yaml").train.batch_size
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), dpi=110, sharey=True)
+    fig, axes = plt.subplots(1, len(splits), figsize=(4.4 * len(splits), 3.8), dpi=110, sharey=True)
     for path in args.probes:
         probe = json.loads(path.read_text())
         rows = [r for r in probe["curve"] if r["step"] > 0]
@@ -40,10 +43,12 @@ def main() -> int:
             if item.startswith("train.batch_size="):
                 batch = int(item.split("=", 1)[1])
         scale = batch if args.x == "pairs" else 1
-        for ax, split in zip(axes, ("train", "val", "test")):
+        for ax, split in zip(axes, splits):
             ax.plot([r["step"] * scale for r in rows], [r[f"{split}_mae"] for r in rows], marker="o", label=probe["name"])
-    titles = ("training pairs (no augmentation)", "validation (seen categories)", "test (unseen categories)")
-    for ax, title in zip(axes, titles):
+    names = {"train": "training pairs (no augmentation)", "val": "validation (seen categories)",
+             "test": "test (unseen categories)", "dev": "development set (dev_pybullet)",
+             "plain": "test objects, plain colours"}
+    for ax, title in zip(axes, (names.get(s, s) for s in splits)):
         ax.set_title(title)
         ax.set_xlabel("training step" if args.x == "step" else "training pairs seen")
         ax.grid(alpha=0.3)
