@@ -8,11 +8,14 @@ from pathlib import Path
 
 
 def table(report: dict) -> str:
-    lines = ["| split | method | pairs | mAE (deg) | median (deg) | Acc@15 | Acc@30 |", "|---|---|---|---|---|---|---|"]
+    lines = ["| split | method | pairs | mAE (deg) | median (deg) | Acc@15 | Acc@30 | mAE up to symmetry | AUROC@30 |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for split, methods in report.items():
         for method, s in methods.items():
+            symmetric = f"{s['mae_sym_deg']:.1f}" if s.get("mae_sym_deg") is not None else "-"
+            confidence = f"{s['auroc30']:.2f}" if s.get("auroc30") is not None else "-"
             lines.append(f"| {split} | {method} | {s['pairs']} | {s['mae_deg']:.1f} | {s['median_deg']:.1f} | "
-                         f"{100 * s['acc15']:.1f}% | {100 * s['acc30']:.1f}% |")
+                         f"{100 * s['acc15']:.1f}% | {100 * s['acc30']:.1f}% | {symmetric} | {confidence} |")
     return "\n".join(lines)
 
 
