@@ -2,8 +2,8 @@
 
 Many real objects look the same under some rotations (a plain bottle about its axis, a box under
 half turns). A rotation S is an appearance symmetry when the coloured surface maps onto itself:
-surface samples turned by S about their centroid land on the surface (within ``distance_tol`` of
-the longest side 1) with the same colour (within ``colour_tol``). Candidates are the turns by
+surface samples turned by S about their centroid land on the surface (99 % of them within
+``distance_tol`` of the longest side 1) with the same colour (within ``colour_tol``). Candidates are the turns by
 360/n degrees (n = 2, 3, 4, 6, 36) about each principal axis of the samples; 36 passing turns about
 one axis stand for a continuous symmetry (answers within 5 degrees of one of them count as it).
 
@@ -20,6 +20,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 TURNS = (2, 3, 4, 6, 36)
+# Share of the surface that must map onto itself: a thin part (a teapot's spout, a mug's handle) is a few
+# per cent of the area and must still break the symmetry, so 90 % would be far too lenient.
+COVERAGE = 0.99
 
 
 def coloured_samples(parts: Sequence[trimesh.Trimesh], count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -57,12 +60,12 @@ class Surface:
         self.probe, self.probe_colours = self.points[::step], self.colours[::step]
 
     def maps_onto_itself(self, S: np.ndarray, distance_tol: float, colour_tol: float) -> bool:
-        """Whether the probe turned by S lands on the surface (90 % of it) with its colour."""
+        """Whether the probe turned by S lands on the surface (99 % of it) with its colour."""
         distance, nearest = self.tree.query(self.probe @ S.T)
-        if np.quantile(distance, 0.9) > distance_tol:
+        if np.quantile(distance, COVERAGE) > distance_tol:
             return False
         mismatch = np.abs(self.colours[nearest] - self.probe_colours).max(axis=1)
-        return float(np.quantile(mismatch, 0.9)) <= colour_tol
+        return float(np.quantile(mismatch, COVERAGE)) <= colour_tol
 
 
 def appearance_symmetries(parts: trimesh.Trimesh | Sequence[trimesh.Trimesh], count: int = 20000, probe: int = 1000,

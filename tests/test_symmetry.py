@@ -47,3 +47,12 @@ def test_error_up_to_symmetry_forgives_exactly_the_symmetric_answers():
     assert symmetric_error_deg(dR_alias, dR_gt, R_r, symmetries[:1]) == pytest.approx(angle_deg(dR_alias, dR_gt))
     other = Rotation.random(random_state=rng.integers(1000)).as_matrix()
     assert symmetric_error_deg(other, dR_gt, R_r, symmetries) <= angle_deg(other, dR_gt) + 1e-9
+
+
+def test_a_thin_part_breaks_the_symmetry_of_a_plain_body():
+    """A plain teapot's spout and handle are a few per cent of its surface, and still tell its turns apart."""
+    for i in range(4):
+        mesh = procedural.make_object("teapot", 0, f"teapot_{i:04d}", appearance={"plain": 1.0})
+        assert len(appearance_symmetries(mesh)) == 1
+    body = coloured(trimesh.creation.cylinder(radius=0.3, height=1.0, sections=64))
+    assert len(appearance_symmetries(body)) > 30
