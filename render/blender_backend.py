@@ -38,9 +38,8 @@ from typing import Sequence
 
 import numpy as np
 import OpenEXR
-import trimesh
 
-from render.base import MeshData, View, check_cameras, merge_parts, mesh_data, mesh_parts
+from render.base import MeshData, View, check_cameras, merge_parts, mesh_parts
 from render.camera import Camera
 from render.egl import require_egl
 from render.lighting import Lighting

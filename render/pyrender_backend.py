@@ -19,7 +19,6 @@ from collections import defaultdict
 from typing import Sequence
 
 import numpy as np
-import trimesh
 
 from render.base import Mesh, MeshData, View, check_cameras, mesh_parts
 from render.camera import Camera
