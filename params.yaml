@@ -19,6 +19,7 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
     plain: 0.0  # one flat material colour (white, grey, black, wood, metal, plastic)
     two_tone: 0.0  # a body material and an accent material on other parts
     textured: 0.0  # a material under smooth noise, a printed band half the time
+  appearance_categories: []  # categories that draw from appearance (the rest keep parts); [] = all
   categories: []
   max_file_mb: 256.0
   max_faces: 2000000

@@ -75,6 +75,10 @@ class MeshesConfig:
     shape_families: ShapeFamilies = ShapeFamilies()
     # How the procedural objects are coloured: weights of the appearance modes, drawn per object.
     appearance: AppearanceWeights = AppearanceWeights()
+    # Categories whose objects draw their appearance from `appearance`; the others keep `parts`.
+    # Empty: every category. [assembly] re-colours the training assemblies and leaves the seen and
+    # unseen categories' objects (validation, test) exactly as they were.
+    appearance_categories: tuple[str, ...] = ()
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).

@@ -230,3 +230,22 @@ def test_shape_families_are_built_on_request_and_train_only(tmp_path):
     for seed in range(4):  # whichever category the draw holds out, never a training family
         document = make_split(rows, SplitConfig(seed=seed, test_category_count=1))
         assert document["splits"]["test"]["categories"] in (["chair"], ["mug"])
+
+
+def test_appearance_categories_recolour_only_the_named_categories(tmp_path):
+    from pipeline.meshsets import build_procedural
+    from pipeline.params import AppearanceWeights
+
+    def colours(config, out):
+        rows = build_procedural(config, out)
+        return {r["object_id"]: load_normalized_mesh(r["mesh_path"]).visual.vertex_colors for r in rows}
+
+    base = dict(categories=("mug", "assembly"), objects_per_category=2, assemblies=2, workers=1)
+    plain = AppearanceWeights(parts=0.0, plain=1.0)
+    before = colours(MeshesConfig(**base), tmp_path / "a")
+    after = colours(MeshesConfig(**base, appearance=plain, appearance_categories=("assembly",)), tmp_path / "b")
+    for object_id, original in before.items():
+        if object_id.startswith("mug"):  # not named: the original colouring, byte for byte
+            np.testing.assert_array_equal(after[object_id], original)
+        else:  # named: one flat colour each
+            assert len(np.unique(after[object_id], axis=0)) == 1 < len(np.unique(original, axis=0))
