@@ -65,7 +65,9 @@ class FineGrid(nn.Module):
         self.mlp = Mlp(stem_width + C + (2 + 4 * cfg.pe_freqs if self.position else 0), C, C)
         self.norm = layer_norm(C)
         self.register_buffer("uv", cell_centres(cfg.match_grid), persistent=False)  # (M, 2)
-        self.blocks = nn.ModuleList([CrossBlock(C, cfg.correspondence_heads, cfg.mlp_ratio, cross_rope=cfg.cross_rope)
+        # the fine blocks do the correspondence module's cross-image work: its ablation switches apply here too
+        self.blocks = nn.ModuleList([CrossBlock(C, cfg.correspondence_heads, cfg.mlp_ratio, self_attention=cfg.self_attention,
+                                                cross_attention=cfg.cross_attention, cross_rope=cfg.cross_rope)
                                      for _ in range(cfg.fine_depth)])
         if cfg.fine_depth:
             self.rope, self.refine_norm = RoPE2D(C // cfg.correspondence_heads, cfg.rope_base), layer_norm(C)

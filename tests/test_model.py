@@ -570,3 +570,33 @@ def test_match_targets_find_the_reference_keypoint_that_sees_the_point():
     w_ref = w.clone()
     w_ref[0, 4] = 0  # a background reference keypoint is never a match
     assert match_targets(query, w, ref, w_ref, dR, radius=0.05)[0, 0] == -1
+
+
+@pytest.mark.parametrize("cross_attention", [True, False])
+def test_cross_attention_off_leaves_every_correspondence_block_blind_to_the_other_image(cross_attention):
+    """model.cross_attention=False (the paper's 'w/o Cross'): in every block of the correspondence
+    module and of the fine blocks that took over its cross-image work, an image's output is a
+    function of its own input alone, so a different reference changes nothing on the query side."""
+    from sacpose.attention import CrossBlock
+    torch.manual_seed(0)
+    model = SACPose(replace(ModelConfig(), cross_attention=cross_attention)).eval()
+    blocks = [m for part in (model.correspondence, model.fine) for m in part.modules() if isinstance(m, CrossBlock)]
+    assert len(blocks) == ModelConfig().correspondence_depth + ModelConfig().fine_depth
+    calls = []
+    hooks = [b.register_forward_hook(lambda m, args, out: calls.append((args[0], out))) for b in blocks]
+    b1, b2 = make_batch(2, 64, seed=1), make_batch(2, 64, seed=2)
+    with torch.no_grad():
+        model(b1["query"], b1["ref"], symmetric=False, reconstruct=False)
+        first, calls[:] = list(calls), []
+        model(b1["query"], b2["ref"], symmetric=False, reconstruct=False)
+    for h in hooks:
+        h.remove()
+    compared = 0
+    for (x1, out1), (x2, out2) in zip(first, calls, strict=True):
+        same_input = (x1 - x2).flatten(1).abs().amax(1) < 1e-7  # rows (images) whose input did not change
+        if same_input.any():
+            compared += 1
+            changed = float((out1 - out2)[same_input].abs().max())
+            assert changed < 1e-6 if not cross_attention else changed > 1e-4
+    # off: every block saw the same query input twice; on: the first one's output already differs
+    assert compared == len(blocks) if not cross_attention else compared >= 1
