@@ -23,35 +23,43 @@ vars:
 
 stages:
   meshes:
-    cmd: python -m pipeline.meshes --out ${paths.meshes}
+    cmd: python -m pipeline.stages.meshes --out ${paths.meshes}
     deps:
       # the team's mesh sets (meshes.source: meshsets/<set>): hashed, so a new or edited mesh reruns
       - meshsets
-      # the params contract every stage loads
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/formats/__init__.py
+      - pipeline/formats/views_release.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/index.py
+      - pipeline/meshsets/loading.py
+      - pipeline/meshsets/objaverse.py
+      - pipeline/meshsets/procedural.py
+      - pipeline/meshsets/sources.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/rendering/__init__.py
+      - pipeline/rendering/tasks.py
+      - pipeline/rendering/units.py
+      - pipeline/rendering/views.py
+      - pipeline/seeds.py
+      - pipeline/stages/meshes.py
       - render/__init__.py
+      - render/base.py
+      - render/camera.py
       - render/config.py
+      - render/contact_sheet.py
+      - render/egl.py
+      - render/lighting.py
+      - render/pyrender_backend.py
       - sacpose/__init__.py
       - sacpose/config.py
-      # the stage (meshsets imports views_release, which renders through the views pool)
-      - pipeline/meshes.py
-      - pipeline/meshsets.py
-      - pipeline/mesh_index.py
-      - pipeline/procedural.py
-      - pipeline/objaverse.py
-      - pipeline/views_release.py
-      - pipeline/views.py
-      - pipeline/render_units.py
-      - pipeline/render_run.py
-      - pipeline/executors.py
-      - pipeline/shards.py
-      - render
       - sacpose/preprocess.py
-      - sacpose/geometry.py
     params:
       - meshes
     outs:
@@ -60,32 +68,37 @@ stages:
     # Renders into data/views.work (not a DVC output: kept between runs, so an interrupted render
     # resumes and added objects render alone) and publishes data/views from it as hard links.
     # Renders only the split's objects (--split): a new split renders just the objects it adds.
-    cmd: python -m pipeline.render --index ${paths.meshes}/index.parquet --split ${paths.split} --out ${paths.views} --work ${paths.views_work}
+    cmd: python -m pipeline.stages.render --index ${paths.meshes}/index.parquet --split ${paths.split} --out ${paths.views} --work ${paths.views_work}
     deps:
       - ${paths.meshes}
       - ${paths.split}
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/formats/__init__.py
+      - pipeline/formats/views_release.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/index.py
+      - pipeline/meshsets/loading.py
+      - pipeline/meshsets/objaverse.py
+      - pipeline/meshsets/splits.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/rendering/__init__.py
+      - pipeline/rendering/executors.py
+      - pipeline/rendering/run.py
+      - pipeline/rendering/tasks.py
+      - pipeline/rendering/units.py
+      - pipeline/rendering/views.py
+      - pipeline/seeds.py
+      - pipeline/stages/render.py
       - render
       - sacpose/__init__.py
       - sacpose/config.py
-      - pipeline/render.py
-      - pipeline/splits.py
-      - pipeline/mesh_index.py
-      - pipeline/meshsets.py
-      - pipeline/procedural.py
-      - pipeline/objaverse.py
-      - pipeline/views.py
-      - pipeline/render_units.py
-      - pipeline/render_run.py
-      - pipeline/executors.py
-      - pipeline/views_release.py
-      - pipeline/shards.py
       - sacpose/preprocess.py
-      - sacpose/geometry.py
     params:
       - render
     outs:
@@ -94,70 +107,102 @@ stages:
       # deletes any shard in the work folder whose key does not match.
       - ${paths.views}
   split:
-    cmd: python -m pipeline.split --index ${paths.meshes}/index.parquet --out ${paths.split}
+    cmd: python -m pipeline.stages.split --index ${paths.meshes}/index.parquet --out ${paths.split}
     deps:
       - ${paths.meshes}/index.parquet
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/index.py
+      - pipeline/meshsets/splits.py
       - pipeline/params.py
+      - pipeline/seeds.py
+      - pipeline/stages/split.py
       - render/__init__.py
       - render/config.py
       - sacpose/__init__.py
       - sacpose/config.py
-      - pipeline/split.py
-      - pipeline/splits.py
-      - pipeline/mesh_index.py
     params:
       - split
     outs:
       - ${paths.split}
   pack:
-    cmd: python -m pipeline.pack --views ${paths.views} --split ${paths.split} --out ${paths.shards}
+    cmd: python -m pipeline.stages.pack --views ${paths.views} --split ${paths.split} --out ${paths.shards}
     deps:
       - ${paths.views}
       - ${paths.split}
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/splits.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/augment.py
+      - pipeline/pairs/packing.py
+      - pipeline/pairs/selection.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/seeds.py
+      - pipeline/stages/pack.py
       - render/__init__.py
       - render/config.py
       - sacpose/__init__.py
       - sacpose/config.py
-      - pipeline/pack.py
-      - pipeline/pairs.py
-      - pipeline/shards.py
-      - pipeline/augment.py
-      - pipeline/splits.py
-      - sacpose/preprocess.py
       - sacpose/geometry.py
+      - sacpose/preprocess.py
     params:
       - pack
     outs:
       - ${paths.shards}
   train:
     cmd: >-
-      python -m pipeline.train --shards ${paths.shards} --split ${paths.split} --model ${paths.model}
+      python -m pipeline.stages.train --shards ${paths.shards} --split ${paths.split} --model ${paths.model}
       --checkpoint ${paths.checkpoint} --live ${paths.live}
     deps:
       - ${paths.shards}/train
       - ${paths.shards}/val
       - ${paths.split}
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/augment.py
+      - pipeline/pairs/loader.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/stages/train.py
       - render/__init__.py
       - render/config.py
-      - pipeline/train.py
-      - pipeline/loader.py
-      - pipeline/augment.py
-      - pipeline/shards.py
-      - sacpose
+      - sacpose/__init__.py
+      - sacpose/attention.py
+      - sacpose/backbone.py
+      - sacpose/checkpoint.py
+      - sacpose/confidence.py
+      - sacpose/config.py
+      - sacpose/correspondence.py
+      - sacpose/decoder.py
+      - sacpose/fine_grid.py
+      - sacpose/geometry.py
+      - sacpose/heads.py
+      - sacpose/interaction.py
+      - sacpose/keypoints.py
+      - sacpose/losses.py
+      - sacpose/mask_head.py
+      - sacpose/matching.py
+      - sacpose/metrics.py
+      - sacpose/model.py
+      - sacpose/perceptual.py
+      - sacpose/preprocess.py
+      - sacpose/refine.py
+      - sacpose/rope.py
+      - sacpose/training.py
     params:
       - model
       - loss
@@ -177,35 +222,43 @@ stages:
     # The extra mesh sets of evaluate.mesh_sets (the development set, the plain unseen objects ...),
     # rendered and packed as test pairs with the render: and pack: settings. The work folder (not an
     # output) keeps downloads, meshes and finished renders, so a new set renders alone.
-    cmd: python -m pipeline.eval_sets --out ${paths.eval_sets} --work ${paths.eval_sets_work}
+    cmd: python -m pipeline.stages.eval_sets --out ${paths.eval_sets} --work ${paths.eval_sets_work}
     deps:
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/formats/__init__.py
+      - pipeline/formats/views_release.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/index.py
+      - pipeline/meshsets/loading.py
+      - pipeline/meshsets/objaverse.py
+      - pipeline/meshsets/procedural.py
+      - pipeline/meshsets/pybullet.py
+      - pipeline/meshsets/sources.py
+      - pipeline/meshsets/splits.py
+      - pipeline/meshsets/symmetry.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/augment.py
+      - pipeline/pairs/packing.py
+      - pipeline/pairs/selection.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/rendering/__init__.py
+      - pipeline/rendering/executors.py
+      - pipeline/rendering/run.py
+      - pipeline/rendering/tasks.py
+      - pipeline/rendering/units.py
+      - pipeline/rendering/views.py
+      - pipeline/seeds.py
+      - pipeline/stages/eval_sets.py
       - render
       - sacpose/__init__.py
       - sacpose/config.py
-      - pipeline/eval_sets.py
-      - pipeline/pybullet_set.py
-      - pipeline/symmetry.py
-      - pipeline/meshsets.py
-      - pipeline/mesh_index.py
-      - pipeline/procedural.py
-      - pipeline/objaverse.py
-      - pipeline/views_release.py
-      - pipeline/views.py
-      - pipeline/render_units.py
-      - pipeline/render_run.py
-      - pipeline/executors.py
-      - pipeline/shards.py
-      - pipeline/pack.py
-      - pipeline/pairs.py
-      - pipeline/augment.py
-      - pipeline/splits.py
-      - sacpose/preprocess.py
       - sacpose/geometry.py
+      - sacpose/preprocess.py
     params:
       - evaluate.mesh_sets
       - render
@@ -214,7 +267,7 @@ stages:
       - ${paths.eval_sets}
   evaluate:
     cmd: >-
-      python -m pipeline.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
+      python -m pipeline.stages.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
       --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
       --eval-sets ${paths.eval_sets}
     deps:
@@ -222,25 +275,53 @@ stages:
       - ${paths.model}
       - ${paths.shards}/test
       - ${paths.shards}/val
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/real.py
+      - pipeline/evaluation/scoring.py
       - pipeline/files.py
+      - pipeline/formats/__init__.py
+      - pipeline/formats/bop.py
+      - pipeline/formats/co3d.py
+      - pipeline/formats/real_views.py
+      - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/symmetry.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/augment.py
+      - pipeline/pairs/loader.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/seeds.py
+      - pipeline/stages/evaluate.py
       - render/__init__.py
       - render/config.py
-      - pipeline/evaluate.py
-      - pipeline/loader.py
-      - pipeline/augment.py
-      # real photographs (evaluate.linemod / evaluate.co3d): their readers and protocols. The
-      # datasets themselves are params (their roots), not deps: DVC does not hash a user's download.
-      - pipeline/symmetry.py
-      - pipeline/real_eval.py
-      - pipeline/bop.py
-      - pipeline/co3d.py
-      - pipeline/splits.py  # stable_int: each object's pair seed
-      - pipeline/shards.py
-      - sacpose
+      - sacpose/__init__.py
+      - sacpose/attention.py
+      - sacpose/backbone.py
+      - sacpose/baselines.py
+      - sacpose/checkpoint.py
+      - sacpose/confidence.py
+      - sacpose/config.py
+      - sacpose/correspondence.py
+      - sacpose/decoder.py
+      - sacpose/fine_grid.py
+      - sacpose/geometry.py
+      - sacpose/heads.py
+      - sacpose/interaction.py
+      - sacpose/keypoints.py
+      - sacpose/losses.py
+      - sacpose/mask_head.py
+      - sacpose/matching.py
+      - sacpose/metrics.py
+      - sacpose/model.py
+      - sacpose/perceptual.py
+      - sacpose/preprocess.py
+      - sacpose/refine.py
+      - sacpose/rope.py
+      - sacpose/training.py
     params:
       - evaluate
       - pack.seed
@@ -261,7 +342,7 @@ stages:
           cache: false
   report:
     cmd: >-
-      python -m pipeline.report --metrics ${paths.eval} --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
+      python -m pipeline.stages.report --metrics ${paths.eval} --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
       --test-shards ${paths.shards}/test --live-plots ${paths.live}/plots/metrics --out ${paths.reports}
     deps:
       - ${paths.eval}
@@ -270,22 +351,24 @@ stages:
       - ${paths.plots}
       - ${paths.shards}/test
       - ${paths.live}/plots/metrics
+      # code: the stage module's import closure (tests/test_stage_deps.py keeps it exact)
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/pairs/__init__.py
+      - pipeline/pairs/augment.py
+      - pipeline/pairs/loader.py
+      - pipeline/pairs/shards.py
       - pipeline/params.py
+      - pipeline/stages/report.py
       - render/__init__.py
       - render/config.py
       - sacpose/__init__.py
       - sacpose/config.py
-      - pipeline/report.py
-      - pipeline/loader.py
-      - pipeline/augment.py
-      - pipeline/shards.py
-      - sacpose/preprocess.py
-      - sacpose/geometry.py
       - sacpose/drawing.py
+      - sacpose/geometry.py
+      - sacpose/preprocess.py
     params:
       - evaluate.seed
       - train.log_every_steps

@@ -201,7 +201,7 @@ evaluate:
       seed: 0
       appearance: {parts: 0.0, plain: 1.0}
 
-gate:  # regression gate of scheduled retraining: python -m pipeline.gate
+gate:  # regression gate of scheduled retraining: python -m pipeline.stages.gate
   baseline: reference/baseline_eval.json  # committed reference metrics
   split: test
   method: sacpose

@@ -7,7 +7,7 @@ there is none) with the default split/pack params into a scratch folder, then me
 pairs/s through the full training loader (decode, crop, in-plane turn and background at
 p = 0.5, uint8 tensors as the model takes them, collate into batches) for three sources of the same pairs:
 
-- ``shards``: the packed Arrow shards, memory-mapped (``pipeline.loader.PairDataset``);
+- ``shards``: the packed Arrow shards, memory-mapped (``pipeline.pairs.loader.PairDataset``);
 - ``png_folder_render``: the baseline: a folder holding the render's own PNG files, one
   file per image (``<object>/<view>_rgb.png`` and ``_mask.png``), read with open/read and
   decoded with the same OpenCV calls; the same ``prepare_view`` then crops the full image;
@@ -43,12 +43,12 @@ from torch.utils.data import DataLoader, default_collate
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline import augment as aug  # noqa: E402
-from pipeline.loader import PairDataset, PairSampler  # noqa: E402
-from pipeline.pack import ViewSource, pack  # noqa: E402
+from pipeline.pairs import augment as aug  # noqa: E402
+from pipeline.pairs.loader import PairDataset, PairSampler  # noqa: E402
+from pipeline.pairs.packing import ViewSource, pack  # noqa: E402
 from pipeline.params import PackConfig, SplitConfig  # noqa: E402
-from pipeline.shards import decode_view  # noqa: E402
-from pipeline.splits import make_split, write_split  # noqa: E402
+from pipeline.pairs.shards import decode_view  # noqa: E402
+from pipeline.meshsets.splits import make_split, write_split  # noqa: E402
 from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view,  # noqa: E402
                                 to_tensor, warp)
 

@@ -30,8 +30,8 @@ import numpy as np
 import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import pipeline.pack as pack  # noqa: E402
-import pipeline.shards as shards  # noqa: E402
+import pipeline.stages.pack as pack  # noqa: E402
+import pipeline.pairs.shards as shards  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
 
 BASELINE = "before"

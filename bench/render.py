@@ -44,12 +44,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from pipeline.meshsets import build_index, load_normalized_mesh, read_index  # noqa: E402
+from pipeline.meshsets.index import read_index
+from pipeline.meshsets.sources import build_index  # noqa: E402
+from pipeline.meshsets.loading import load_normalized_mesh
 from pipeline.params import MeshesConfig  # noqa: E402
 from pipeline.files import write_atomic
-from pipeline.render_run import render_index
-from pipeline.render_units import make_tasks, render_object, select_part
-from pipeline.views import contact_sheet_from_views
+from pipeline.rendering.run import render_index
+from pipeline.rendering.units import make_tasks, render_object, select_part
+from pipeline.rendering.views import contact_sheet_from_views
 from render import BlenderConfig, RenderConfig, make_renderer  # noqa: E402
 
 TARGETS = {"pyrender": 60.0, "blender-workbench": 10.0}  # pool views/s on the 2-core box at 256 px

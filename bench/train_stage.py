@@ -4,7 +4,7 @@
     python bench/train_stage.py [--shards data/shards] [--split data/split.json] [--steps 200]
         [--rounds 2] [--variant NAME:key=value,key=value ...] [--out metrics/bench_train_stage.json]
 
-Each run is the stage's command (``python -m pipeline.train``) over params.yaml with ``max_steps``
+Each run is the stage's command (``python -m pipeline.stages.train``) over params.yaml with ``max_steps``
 and the variant's settings; pairs/s is the stage's own (dvclive ``train/pairs_per_s``: the epoch's
 pairs over its training time, start-up and per-epoch scoring left out; per-epoch validation is
 left out too, the runs see ``train/`` only). Where ``bench/step_variants.py`` times the model's
@@ -36,7 +36,7 @@ def run_stage(shards: Path, split: Path, work: Path, train: dict) -> float:
     (work / "shards" / "train").symlink_to(shards.resolve() / "train")
     (work / "params.yaml").write_text(yaml.safe_dump(raw))
     env = {k: v for k, v in os.environ.items() if k != "WORLD_SIZE"}
-    command = [sys.executable, "-m", "pipeline.train", "--params", str(work / "params.yaml"),
+    command = [sys.executable, "-m", "pipeline.stages.train", "--params", str(work / "params.yaml"),
                "--shards", str(work / "shards"), "--split", str(split.resolve()), "--model", str(work / "m.pt"),
                "--checkpoint", str(work / "ck" / "last.pt"), "--live", str(work / "live")]
     subprocess.run(command, cwd=ROOT, env=env, check=True, stdout=subprocess.DEVNULL)

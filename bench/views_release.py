@@ -26,10 +26,10 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from pipeline.files import write_atomic  # noqa: E402
-from pipeline.meshsets import build_index  # noqa: E402
+from pipeline.meshsets.sources import build_index  # noqa: E402
 from pipeline.params import MeshesConfig  # noqa: E402
-from pipeline.render_run import render_index  # noqa: E402
-from pipeline.views_release import export_views_release, index_rows  # noqa: E402
+from pipeline.rendering.run import render_index  # noqa: E402
+from pipeline.formats.views_release import export_views_release, index_rows  # noqa: E402
 from render import RenderConfig  # noqa: E402
 
 

@@ -26,7 +26,7 @@ __all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_ove
 
 @dataclass(frozen=True)
 class AppearanceWeights:
-    """Relative weights of the procedural objects' appearance modes (``pipeline.procedural.APPEARANCES``)."""
+    """Relative weights of the procedural objects' appearance modes (``pipeline.meshsets.procedural.APPEARANCES``)."""
 
     parts: float = field(default=1.0, metadata={"min": 0.0})  # each part its own colour, gradients and stripes
     single: float = field(default=0.0, metadata={"min": 0.0})  # one colour, gradients and stripes kept
@@ -221,7 +221,7 @@ class EvaluateConfig:
 
 @dataclass(frozen=True)
 class GateConfig:
-    """The regression gate of scheduled retraining (``python -m pipeline.gate``)."""
+    """The regression gate of scheduled retraining (``python -m pipeline.stages.gate``)."""
 
     baseline: str = field(default="reference/baseline_eval.json", metadata={"help": "committed reference metrics"})
     split: str = "test"

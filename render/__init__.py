@@ -12,7 +12,8 @@ loads a backend nor makes a stage depend on one.
 from importlib import import_module
 
 _EXPORTS = {
-    **{name: "base" for name in ("MeshData", "Renderer", "View", "make_renderer", "mesh_data")},
+    **{name: "base" for name in ("MeshData", "Renderer", "View", "mesh_data")},
+    "make_renderer": "backends",
     **{name: "camera" for name in ("Camera", "inplane_rotation", "intrinsics", "look_at", "make_camera",
                                    "project_points", "rot_z", "sample_cameras", "sample_directions")},
     "BlenderConfig": "config", "RenderConfig": "config",

@@ -8,7 +8,6 @@ draw the same triangles with the same normals and colours.
 """
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass
 from typing import Optional, Protocol, Sequence, Union
 
@@ -18,7 +17,6 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from render.camera import Camera
-from render.egl import RendererUnavailable
 from render.lighting import Lighting
 
 # Edges sharper than this are shaded flat (vertices split), smoother ones smooth.
@@ -191,22 +189,6 @@ class Renderer(Protocol):
 
     def close(self) -> None:
         ...
-
-
-def make_renderer(config, **kwargs) -> Renderer:
-    """The backend named by ``config.backend`` (a :class:`~render.config.RenderConfig`)."""
-    if config.backend == "pyrender":
-        from render.pyrender_backend import PyrenderRenderer
-        return PyrenderRenderer(config, **kwargs)
-    if config.backend == "blender":
-        missing = [name for name in ("bpy", "OpenEXR") if importlib.util.find_spec(name) is None]
-        if missing:
-            raise RendererUnavailable(f"render.backend: blender needs {' and '.join(missing)}, which the "
-                                      "'blender' extra installs: pip install -c constraints.txt -e '.[blender]' "
-                                      "(make setup installs it with the dev extra)")
-        from render.blender_backend import BlenderRenderer
-        return BlenderRenderer(config, **kwargs)
-    raise ValueError(f"render.backend: {config.backend!r} is not one of pyrender, blender")
 
 
 def check_cameras(cameras: Sequence[Camera], image_size: int) -> None:

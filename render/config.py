@@ -44,7 +44,7 @@ class BlenderConfig:
 class RenderConfig:
     """How every object of the mesh index becomes views (RGB, mask, R, K)."""
 
-    # views_release: no rendering; the pipeline imports Zero123's renders (pipeline.views_release)
+    # views_release: no rendering; the pipeline imports Zero123's renders (pipeline.formats.views_release)
     # with the render stage's pool, and only hfov_deg and png_compression apply.
     backend: Literal["pyrender", "blender", "views_release"] = "pyrender"
     image_size: int = field(default=128, metadata={"min": 16, "max": 4096, "help": "square image side, px"})

@@ -81,7 +81,7 @@ def canonical_turn_deg(rgba: np.ndarray) -> float:
     == canonical_turn_deg(rgba)`` (mod 360): an in-plane turn of the input is undone, and what
     is left of the relative in-plane rotation is what the two views' shading disagrees on. It
     relies on light from one side making the same side bright in both views (the ``canonical``
-    baseline of ``pipeline.evaluate`` measures what it recovers). Empty or flat object: 0.
+    baseline of ``pipeline.stages.evaluate`` measures what it recovers). Empty or flat object: 0.
     """
     du, dv, _ = _intensity_offset(rgba, "canonical_turn_deg")
     if du * du + dv * dv < 1e-12:

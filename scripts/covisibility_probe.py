@@ -12,7 +12,7 @@ weights on the true object cells, the predicted mask and the true co-visibility.
 import sys, torch, time, torch.nn as nn
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.loader import make_loader
+from pipeline.pairs.loader import make_loader
 from sacpose.checkpoint import load_model
 from sacpose.geometry import angular_error_deg, weighted_svd_rotation
 from sacpose.losses import match_targets

@@ -15,8 +15,8 @@ import json
 import numpy as np
 import torch
 
-from pipeline.evaluate import ground_truth, run_canonical, run_model, score
-from pipeline.loader import PairDataset
+from pipeline.evaluation.scoring import ground_truth, run_canonical, run_model, score
+from pipeline.pairs.loader import PairDataset
 from pipeline.params import load_params
 from sacpose.checkpoint import load_model
 

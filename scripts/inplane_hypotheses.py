@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.loader import make_loader
+from pipeline.pairs.loader import make_loader
 from sacpose.checkpoint import load_model
 from sacpose.geometry import angular_error_deg, rot_z
 from sacpose.metrics import summarise_errors

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.loader import make_loader  # noqa: E402
+from pipeline.pairs.loader import make_loader  # noqa: E402
 from sacpose.checkpoint import load_model  # noqa: E402
 from sacpose.geometry import angular_error_deg, chordal_mean, rot_z  # noqa: E402
 from sacpose.metrics import summarise_errors  # noqa: E402

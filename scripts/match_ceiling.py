@@ -12,7 +12,7 @@ import argparse
 
 import numpy as np
 
-from pipeline.loader import PairDataset
+from pipeline.pairs.loader import PairDataset
 from sacpose.geometry import angular_error_deg, weighted_svd_rotation
 from sacpose.losses import match_targets
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from pipeline.loader import make_loader
+from pipeline.pairs.loader import make_loader
 from sacpose.checkpoint import load_model
 from sacpose.losses import match_targets
 

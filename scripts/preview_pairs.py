@@ -2,8 +2,8 @@
 
     python scripts/preview_pairs.py data/shards/test docs/pack_test_pairs_canonical.png [--image-size 96] [--pairs 5]
 
-(`python -m pipeline.loader SPLIT_DIR` draws the pairs as packed.) Kept out of pipeline/ on
-purpose: the train stage depends on pipeline/loader.py, and a preview tool should not retrain.
+(`python -m pipeline.pairs.loader SPLIT_DIR` draws the pairs as packed.) Kept out of pipeline/ on
+purpose: the train stage depends on pipeline/pairs/loader.py, and a preview tool should not retrain.
 """
 import argparse
 import sys
@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.loader import PairDataset, preview  # noqa: E402
+from pipeline.pairs.loader import PairDataset, preview  # noqa: E402
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

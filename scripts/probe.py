@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 import yaml
 
-from pipeline.loader import augment_options, make_loader
+from pipeline.pairs.loader import augment_options, make_loader
 from pipeline.params import load_params
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose

@@ -19,7 +19,7 @@ import torch
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.loader import augment_options, make_loader  # noqa: E402
+from pipeline.pairs.loader import augment_options, make_loader  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
 from sacpose.model import SACPose  # noqa: E402
 from sacpose.training import LossModule, make_optimizer, seed_everything  # noqa: E402

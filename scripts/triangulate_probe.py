@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.loader import make_loader  # noqa: E402
+from pipeline.pairs.loader import make_loader  # noqa: E402
 from sacpose.checkpoint import load_model  # noqa: E402
 from sacpose.metrics import summarise_errors  # noqa: E402
 from sacpose.training import rotation_errors  # noqa: E402

@@ -21,13 +21,13 @@ import numpy as np
 import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.meshsets import build_index  # noqa: E402
-from pipeline.pack import pack  # noqa: E402
+from pipeline.meshsets.sources import build_index  # noqa: E402
+from pipeline.pairs.packing import pack  # noqa: E402
 from pipeline.params import MeshesConfig, PackConfig, SplitConfig  # noqa: E402
-from pipeline.splits import make_split, write_split  # noqa: E402
-from pipeline.render_run import render_index  # noqa: E402
-from pipeline.views import decode_mask, decode_rgb, read_views  # noqa: E402
-from pipeline.views_release import export_views_release, index_rows  # noqa: E402
+from pipeline.meshsets.splits import make_split, write_split  # noqa: E402
+from pipeline.rendering.run import render_index  # noqa: E402
+from pipeline.rendering.views import decode_mask, decode_rgb, read_views  # noqa: E402
+from pipeline.formats.views_release import export_views_release, index_rows  # noqa: E402
 from render import RenderConfig  # noqa: E402
 
 

@@ -32,9 +32,10 @@ sys.path.insert(0, str(ROOT))
 
 import pyarrow.parquet as pq  # noqa: E402
 
-from pipeline import executors  # noqa: E402
+from pipeline.rendering import executors  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
-from pipeline.render_run import RenderError, render_index  # noqa: E402
+from pipeline.rendering.tasks import RenderError  # noqa: E402
+from pipeline.rendering.run import render_index
 from render import BlenderConfig  # noqa: E402
 
 WRITES: list[tuple[str, str, str]] = []

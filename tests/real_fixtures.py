@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.meshsets import build_index, load_normalized_mesh
+from pipeline.meshsets.sources import build_index
+from pipeline.meshsets.loading import load_normalized_mesh
 from pipeline.params import MeshesConfig
-from pipeline.render_run import render_index
-from pipeline.views import read_views
+from pipeline.rendering.run import render_index
+from pipeline.rendering.views import read_views
 from render import RenderConfig
 
 CATEGORIES = ("car", "chair", "mug")

@@ -169,9 +169,9 @@ TEST_CATEGORIES = ("gamma",)
 def build_packed(root: Path, pack_config=None, n_views: int = 8, size: int = 64,
                  empty: dict[str, tuple[int, ...]] | None = None, depth: bool = False) -> dict[str, Path]:
     """Views of OBJECTS, their split (gamma unseen) and shards under ``root``; the paths."""
-    from pipeline.pack import pack
+    from pipeline.pairs.packing import pack
     from pipeline.params import PackConfig, SplitConfig
-    from pipeline.splits import make_split, write_split
+    from pipeline.meshsets.splits import make_split, write_split
 
     root.mkdir(parents=True, exist_ok=True)
     rows = [{"object_id": o, "category": c, "status": "ok"} for o, c in OBJECTS.items()]

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.bop import BopError, object_label, object_name, read_bop, resolve_object_ids
-from pipeline.real_export import export_bop
+from pipeline.formats.bop import BopError, object_label, object_name, read_bop, resolve_object_ids
+from pipeline.formats.real_export import export_bop
 from tests.real_fixtures import intrinsics, rendered, rotation  # noqa: F401 - rendered is a fixture
 
 
@@ -86,7 +86,7 @@ def test_object_without_images_is_an_error_naming_it(broken):
 def test_missing_mask_is_a_counted_skip_naming_the_file(broken, caplog):
     (broken / "test" / "000003" / "mask_visib" / "000005_000000.png").unlink()
     (broken / "test" / "000003" / "mask_visib" / "000006_000000.png").unlink()
-    with caplog.at_level(logging.WARNING, logger="pipeline.bop"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.formats.bop"):
         read = read_bop(broken, "test")
     assert len(read.instances) == 22 and read.skipped == {"missing_mask": 2}
     assert "000003/mask_visib/000005_000000.png: file not found" in caplog.text

@@ -10,9 +10,9 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.co3d import opencv_from_pytorch3d, pytorch3d_from_opencv, read_co3d
-from pipeline.real_export import export_co3d
-from pipeline.real_eval import RealDataError
+from pipeline.formats.co3d import opencv_from_pytorch3d, pytorch3d_from_opencv, read_co3d
+from pipeline.formats.real_export import export_co3d
+from pipeline.formats.real_views import RealDataError
 from tests.real_fixtures import CATEGORIES, TRIM_TOP, intrinsics, rendered, rotation  # noqa: F401
 
 
@@ -110,7 +110,7 @@ def test_unknown_category_is_an_error_naming_it(co3d):
 def test_missing_mask_and_empty_mask_are_counted_skips(broken, caplog):
     (broken / "car" / "car_0000" / "masks" / "frame000002.png").unlink()
     rewrite(broken / "chair" / "frame_annotations.jgz", lambda frames: frames[3]["mask"].update(mass=0.0))
-    with caplog.at_level(logging.WARNING, logger="pipeline.co3d"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.formats.co3d"):
         views, info = read_co3d(broken, CATEGORIES)
     assert info["skipped"] == {"missing_mask": 1, "empty_mask": 1} and len(views) == 22
     assert "car_0000/masks/frame000002.png: missing_mask" in caplog.text

@@ -56,7 +56,7 @@ def test_auto_without_a_gpu_is_the_cpu_and_a_named_kind_is_an_error():
 def test_real_blender_auto_renders_on_the_cpu_here_and_the_stage_says_so(tmp_path, caplog):
     import trimesh
 
-    from pipeline.render_run import render_index
+    from pipeline.rendering.run import render_index
 
     mesh = tmp_path / "box.glb"
     mesh.write_bytes(trimesh.creation.box(extents=(1.0, 0.5, 0.3)).export(file_type="glb"))
@@ -73,7 +73,8 @@ def test_real_blender_auto_renders_on_the_cpu_here_and_the_stage_says_so(tmp_pat
 
 @pytest.mark.skipif(HAS_GPU, reason="this machine has a GPU")
 def test_real_blender_cuda_without_a_gpu_fails_the_stage_clearly(tmp_path):
-    from pipeline.render_run import RenderError, render_index
+    from pipeline.rendering.tasks import RenderError
+    from pipeline.rendering.run import render_index
 
     config = RenderConfig(image_size=16, views_per_object=1, backend="blender",
                           blender=BlenderConfig(engine="cycles", samples=1, device="cuda"))

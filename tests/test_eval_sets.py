@@ -8,7 +8,9 @@ import zipfile
 import pytest
 import torch
 
-from pipeline import eval_sets, evaluate, pybullet_set
+from pipeline.stages import eval_sets
+from pipeline.stages import evaluate
+from pipeline.meshsets import pybullet as pybullet_set
 from pipeline.params import parse_params
 from sacpose.checkpoint import save_model
 from sacpose.model import SACPose

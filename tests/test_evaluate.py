@@ -1,12 +1,13 @@
-"""pipeline.evaluate: a canonical-turn model's predictions come back in the frames of the packed images."""
+"""pipeline.stages.evaluate: a canonical-turn model's predictions come back in the frames of the packed images."""
 from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from pipeline import evaluate
-from pipeline.loader import PairDataset, make_loader
+from pipeline.evaluation import scoring
+from pipeline.stages import evaluate
+from pipeline.pairs.loader import PairDataset, make_loader
 from pipeline.params import parse_params
 from sacpose.model import SACPose
 from sacpose.preprocess import fold_inplane
@@ -29,8 +30,8 @@ def test_model_predictions_are_unfolded_to_the_packed_frames(packed, canonical):
     params = parse_params({"train": {"batch_size": 5}})
     split_dir = packed["shards"] / "test"
     dataset = PairDataset(split_dir, 32, augment=False)
-    result = evaluate.run_model(model, split_dir, params, torch.device("cpu"))
-    errors = evaluate.score(evaluate.ground_truth(dataset), result.dR)
+    result = scoring.run_model(model, split_dir, params, torch.device("cpu"))
+    errors = scoring.score(scoring.ground_truth(dataset), result.dR)
     # the same model scored in the frames it saw (error angles do not depend on the frame)
     seen = rotation_errors(model, make_loader(split_dir, 32, 5, canonical=canonical), torch.device("cpu"))
     by_id = dict(zip(seen["pair_id"].tolist(), seen["error_deg"]))
@@ -39,11 +40,11 @@ def test_model_predictions_are_unfolded_to_the_packed_frames(packed, canonical):
 
 def test_canonical_baseline_is_identity_between_the_canonically_turned_images(packed):
     dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
-    result = evaluate.run_canonical(dataset)
+    result = scoring.run_canonical(dataset)
     canonical = PairDataset(packed["shards"] / "test", 32, augment=False, canonical=True)
     for i in range(len(dataset)):
         label = canonical[i]["dR"].double().numpy()  # dR between the turned images
-        assert np.isclose(evaluate.score(evaluate.ground_truth(dataset)[i:i + 1], result.dR[i:i + 1])[0],
+        assert np.isclose(scoring.score(scoring.ground_truth(dataset)[i:i + 1], result.dR[i:i + 1])[0],
                           np.degrees(np.arccos(np.clip((np.trace(label) - 1) / 2, -1, 1))), atol=1e-3)
 
 
@@ -53,7 +54,7 @@ def test_further_models_are_scored_on_the_same_pairs(packed):
     models = {"sacpose": SACPose(TINY, TINY_LOSS).eval(),
               "global": SACPose(replace(TINY, regression="global", canonical_inplane=True), TINY_LOSS).eval()}
     params = parse_params({"model": {"image_size": 32}, "evaluate": {"baselines": ["identity", "canonical"]}})
-    report, breakdown, curves, rows = evaluate.evaluate_split(packed["shards"] / "test", models, params, torch.device("cpu"))
+    report, breakdown, curves, rows = scoring.evaluate_split(packed["shards"] / "test", models, params, torch.device("cpu"))
     assert list(report) == ["sacpose", "global", "identity", "canonical"] == list(curves)
     pairs = len(PairDataset(packed["shards"] / "test", 32))
     ids = {m: [r["pair_id"] for r in rows if r["method"] == m] for m in report}
@@ -64,28 +65,28 @@ def test_further_models_are_scored_on_the_same_pairs(packed):
 def test_sift_uses_each_views_stored_intrinsics(packed, monkeypatch):
     """External data need not share render.hfov_deg: the crop's K comes from the view's own K."""
     dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
-    _, _, K_crop = evaluate.sift_view(dataset, 0, 0.0)
+    _, _, K_crop = scoring.sift_view(dataset, 0, 0.0)
     dataset.view_K = dataset.view_K.copy()
     dataset.view_K[0] = dataset.view_K[0] @ np.diag([2.0, 2.0, 1.0])  # twice the focal length
-    _, _, K_long = evaluate.sift_view(dataset, 0, 0.0)
+    _, _, K_long = scoring.sift_view(dataset, 0, 0.0)
     assert np.isclose(K_long[0, 0], 2 * K_crop[0, 0]) and np.isclose(K_long[1, 1], 2 * K_crop[1, 1])
 
 
 def pair_numbered_answers(dataset, seed, indices):
-    """A stand-in for evaluate.sift_pairs whose answer names its pair: Rz(pair index + seed degrees)."""
+    """A stand-in for scoring.sift_pairs whose answer names its pair: Rz(pair index + seed degrees)."""
     turns = [fold_inplane(np.eye(3), float(i) + seed) for i in indices]
     return np.stack(turns), sum(int(i) % 2 for i in indices)
 
 
 def test_sift_over_processes_gives_the_serial_answers_in_pair_order(packed, monkeypatch):
-    monkeypatch.setattr(evaluate, "SIFT_CHUNK", 3)  # several chunks even on the small test split
+    monkeypatch.setattr(scoring, "SIFT_CHUNK", 3)  # several chunks even on the small test split
     dataset = PairDataset(packed["shards"] / "test", 32, augment=False)
     expected = pair_numbered_answers(dataset, 5, range(len(dataset)))
     for workers in (1, 2):
-        result = evaluate.run_sift(dataset, seed=5, workers=workers, solve=pair_numbered_answers)
+        result = scoring.run_sift(dataset, seed=5, workers=workers, solve=pair_numbered_answers)
         assert np.array_equal(result.dR, expected[0]) and result.fallbacks == expected[1]
     # the real solver in spawned processes: the same answers as in this one
-    serial, parallel = (evaluate.run_sift(dataset, seed=0, workers=w) for w in (1, 2))
+    serial, parallel = (scoring.run_sift(dataset, seed=0, workers=w) for w in (1, 2))
     assert len(serial.dR) == len(dataset) and np.array_equal(serial.dR, parallel.dR)
     assert serial.fallbacks == parallel.fallbacks
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.real_export import export_bop
+from pipeline.formats.real_export import export_bop
 from pipeline.config import to_mapping
-from pipeline.finetune import finetune
+from pipeline.stages.finetune import finetune
 from pipeline.params import parse_params
-from pipeline.real_eval import RealDataError, real_sections
+from pipeline.formats.real_views import RealDataError
+from pipeline.evaluation.real import real_sections
 from sacpose.checkpoint import load_model, save_model
 from sacpose.model import SACPose
 from sacpose.training import weights_digest
@@ -46,8 +47,8 @@ def test_finetuning_continues_from_the_model_and_is_scored_beside_it(setup):
 def _candidates(params, base):
     """Ordered pairs of each training object's views under the 90 deg limit (in-plane zeroed)."""
     import numpy as np
-    from pipeline.bop import read_bop
-    from pipeline.real_eval import pair_angles_deg, zero_inplane
+    from pipeline.formats.bop import read_bop
+    from pipeline.evaluation.real import pair_angles_deg, zero_inplane
     counts = []
     for obj_id in (1, 2):
         R = np.stack([i.R for i in read_bop(base / "lm", "test", [obj_id]).instances])

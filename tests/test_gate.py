@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from pipeline.gate import main
+from pipeline.stages.gate import main
 
 
 def _write(path, mae, acc30, split="test", method="sacpose"):

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from pipeline.loader import PairDataset, PairSampler, make_loader
+from pipeline.pairs.loader import PairDataset, PairSampler, make_loader
 from tests.synthetic_views import build_packed, input_views
 
 S = 32
@@ -252,8 +252,8 @@ def test_canonical_samples_fold_the_canonical_turn_into_dR(packed):
     """canonical=True: each image is turned on to its canonical pose and dR follows the turned cameras."""
     import cv2
 
-    from pipeline.augment import make_background
-    from pipeline.shards import decode_view
+    from pipeline.pairs.augment import make_background
+    from pipeline.pairs.shards import decode_view
     from sacpose.preprocess import canonical_turn_deg, prepare_view, unfold_turns
 
     source = input_views(packed["views"])
@@ -297,8 +297,8 @@ def test_the_canonical_turn_is_measured_on_the_image_as_given(packed, monkeypatc
     """Not on the stored view: its mask axis must have turned by the perturbation (as predict's input has)."""
     import cv2
 
-    import pipeline.loader as loader_module
-    from pipeline.shards import decode_view
+    import pipeline.pairs.loader as loader_module
+    from pipeline.pairs.shards import decode_view
 
     measured = []
 

@@ -12,7 +12,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from pipeline.meshsets import discover_folder, index_external, load_normalized_mesh, load_normalized_parts
+from pipeline.meshsets.sources import discover_folder, index_external
+from pipeline.meshsets.loading import load_normalized_mesh, load_normalized_parts
 from pipeline.params import MeshesConfig
 from render.camera import make_camera
 from render.config import RenderConfig

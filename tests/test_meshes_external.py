@@ -7,7 +7,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from pipeline.meshsets import MeshSetError, build_index, load_normalized_mesh
+from pipeline.meshsets.loading import MeshSetError, load_normalized_mesh
+from pipeline.meshsets.sources import build_index
 from pipeline.params import MeshesConfig
 
 

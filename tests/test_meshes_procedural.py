@@ -7,9 +7,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipeline import procedural
+from pipeline.meshsets import procedural
 from tests.dvc_stages import stage_argv
-from pipeline.meshsets import build_index, load_normalized_mesh
+from pipeline.meshsets.sources import build_index
+from pipeline.meshsets.loading import load_normalized_mesh
 from pipeline.params import MeshesConfig
 
 
@@ -89,7 +90,7 @@ def test_build_index_writes_glbs_that_load_back(tmp_path):
 
 
 def test_unknown_procedural_category_lists_the_available_ones(tmp_path):
-    from pipeline.meshsets import MeshSetError
+    from pipeline.meshsets.loading import MeshSetError
     with pytest.raises(MeshSetError, match="unknown procedural categories spaceship; available: airplane"):
         build_index(MeshesConfig(categories=("spaceship",)), tmp_path)
 
@@ -122,7 +123,7 @@ def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
 
 
 def test_assemblies_are_added_on_request_and_vary(tmp_path):
-    from pipeline.meshsets import build_procedural
+    from pipeline.meshsets.sources import build_procedural
     from pipeline.params import MeshesConfig
     rows = build_procedural(MeshesConfig(categories=("mug", "assembly"), objects_per_category=1, assemblies=3),
                             tmp_path)
@@ -141,7 +142,7 @@ def test_assemblies_are_added_on_request_and_vary(tmp_path):
 def test_procedural_set_is_the_same_built_over_processes(tmp_path):
     """meshes.workers: the objects built over two processes are the serial build's, byte for byte,
     in the same order."""
-    from pipeline.meshsets import build_procedural
+    from pipeline.meshsets.sources import build_procedural
     from pipeline.params import MeshesConfig
     config = dict(categories=("mug", "chair", "assembly"), objects_per_category=6, assemblies=6)
     serial = build_procedural(MeshesConfig(workers=1, **config), tmp_path / "serial")
@@ -218,9 +219,9 @@ def test_shape_families_are_normalised_closed_enough_and_vary(family):
 
 
 def test_shape_families_are_built_on_request_and_train_only(tmp_path):
-    from pipeline.meshsets import build_procedural
+    from pipeline.meshsets.sources import build_procedural
     from pipeline.params import ShapeFamilies, SplitConfig
-    from pipeline.splits import make_split
+    from pipeline.meshsets.splits import make_split
 
     config = MeshesConfig(categories=("mug", "chair", "blob", "vessel"), objects_per_category=3, assemblies=0,
                           shape_families=ShapeFamilies(blob=4, vessel=2, solid=5))
@@ -233,7 +234,7 @@ def test_shape_families_are_built_on_request_and_train_only(tmp_path):
 
 
 def test_appearance_categories_recolour_only_the_named_categories(tmp_path):
-    from pipeline.meshsets import build_procedural
+    from pipeline.meshsets.sources import build_procedural
     from pipeline.params import AppearanceWeights
 
     def colours(config, out):

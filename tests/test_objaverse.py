@@ -1,4 +1,4 @@
-"""`python -m pipeline.objaverse`: an LVIS annotation file and a folder of .glb files -> the
+"""`python -m pipeline.meshsets.objaverse`: an LVIS annotation file and a folder of .glb files -> the
 CSV manifest that meshes.source accepts."""
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from pipeline import objaverse
-from pipeline.meshsets import build_index, discover_manifest
-from pipeline.objaverse import LvisError, load_lvis, select_lvis
+from pipeline.meshsets import objaverse
+from pipeline.meshsets.sources import build_index, discover_manifest
+from pipeline.meshsets.objaverse import LvisError, load_lvis, select_lvis
 from pipeline.params import MeshesConfig
 
 ANNOTATIONS = {

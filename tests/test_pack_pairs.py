@@ -6,11 +6,11 @@ import pyarrow as pa
 import pytest
 import torch
 
-from pipeline import augment
-from pipeline.pack import check_packed
-from pipeline.pairs import candidate_pairs, relative_rotation, select_pairs
+from pipeline.pairs import augment
+from pipeline.pairs.packing import check_packed
+from pipeline.pairs.selection import candidate_pairs, relative_rotation, select_pairs
 from pipeline.params import PackConfig
-from pipeline.splits import LeakageError
+from pipeline.meshsets.splits import LeakageError
 from render.camera import rot_z as rot_z_rad
 from sacpose.geometry import angular_error_deg
 from tests.synthetic_views import OBJECTS, TEST_CATEGORIES, build_packed, input_views

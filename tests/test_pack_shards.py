@@ -10,11 +10,10 @@ import pytest
 import torch
 import yaml
 
-from pipeline import augment
-from pipeline import pack as pack_stage
-from pipeline.loader import PairDataset
-from pipeline.shards import (SHARD_SCHEMA_VERSION, ShardError, decode_view, encode_rgba, open_table, read_manifest,
-                             verify_split)
+from pipeline.pairs import augment
+from pipeline.stages import pack as pack_stage
+from pipeline.pairs.loader import PairDataset
+from pipeline.pairs.shards import SHARD_SCHEMA_VERSION, ShardError, decode_view, encode_rgba, open_table, read_manifest, verify_split
 from pipeline.params import PackConfig
 from sacpose.preprocess import prepare_view
 from tests.synthetic_views import build_packed, input_views
@@ -144,7 +143,7 @@ def test_stored_crops_are_lossless(packed):
 def test_the_stored_box_is_the_tightest_one_over_every_nonblack_or_mask_pixel(seed):
     """A few scattered pixels, each non-zero in one channel only, or in the mask only: the stored crop,
     pasted back at (x0, y0) on black, is the image; its box is the bounding box of those pixels."""
-    from pipeline.shards import encode_view
+    from pipeline.pairs.shards import encode_view
     rng = np.random.default_rng(seed)
     rgb, mask = np.zeros((40, 56, 3), np.uint8), np.zeros((40, 56), np.uint8)
     points = [(int(rng.integers(40)), int(rng.integers(56))) for _ in range(4)]
@@ -233,7 +232,7 @@ def test_png_codec_packs_the_same_pixels(packed, tmp_path):
 
 
 def test_shard_tables_built_from_joined_buffers_equal_arrows_own():
-    from pipeline.shards import VIEWS_SCHEMA, table_from_columns
+    from pipeline.pairs.shards import VIEWS_SCHEMA, table_from_columns
     rng = np.random.default_rng(0)
     n = 7
     columns = {"object_id": [f"o{i}" for i in range(n)], "category": ["c"] * n, "view": list(range(n)),

@@ -111,7 +111,7 @@ def test_a_stage_with_bad_params_says_so_in_one_line_and_exits_2(tmp_path):
     import sys
     bad = tmp_path / "params.yaml"
     bad.write_text("render:\n  backend: blendr\n")
-    result = subprocess.run([sys.executable, "-m", "pipeline.split", "--params", str(bad), "--index",
+    result = subprocess.run([sys.executable, "-m", "pipeline.stages.split", "--params", str(bad), "--index",
                              str(tmp_path / "index.parquet"), "--out", str(tmp_path / "split.json")], capture_output=True,
                             text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
     assert result.returncode == 2
@@ -147,7 +147,7 @@ def test_a_stage_whose_section_is_missing_says_so_in_one_line_and_exits_2(tmp_pa
     del params["split"]
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
-    result = subprocess.run([sys.executable, "-m", "pipeline.split", "--params", str(path), "--index",
+    result = subprocess.run([sys.executable, "-m", "pipeline.stages.split", "--params", str(path), "--index",
                              str(tmp_path / "index.parquet"), "--out", str(tmp_path / "split.json")], capture_output=True,
                             text=True, cwd=repo_root, timeout=120)
     assert result.returncode == 2

@@ -212,7 +212,7 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
 
 def test_experiment_on_imported_views_release_renders(tiny_repo, tmp_path):
     """The workspace's views in Zero123's layout, imported by an experiment: split to evaluate run unchanged."""
-    from pipeline.views_release import export_views_release
+    from pipeline.formats.views_release import export_views_release
 
     workdir, _ = tiny_repo
     root, lvis = tmp_path / "views_release", tmp_path / "lvis-annotations.json"

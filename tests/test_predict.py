@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.procedural import make_object
+from pipeline.meshsets.procedural import make_object
 from render import RenderConfig, make_renderer
 from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting

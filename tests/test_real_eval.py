@@ -13,13 +13,13 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from pipeline import evaluate
-from pipeline.real_export import export_bop
-from pipeline.real_export import export_co3d
+from pipeline.stages import evaluate
+from pipeline.formats.real_export import export_bop
+from pipeline.formats.real_export import export_co3d
 from pipeline.config import to_mapping
 from pipeline.params import parse_params
-from pipeline.real_eval import (RealView, inplane_angle_deg, linemod_pairs, linemod_pairs_by_object,
-                                mean_over_groups, random_pairs, real_sections, zero_inplane)
+from pipeline.formats.real_views import RealView
+from pipeline.evaluation.real import inplane_angle_deg, linemod_pairs, linemod_pairs_by_object, mean_over_groups, random_pairs, real_sections, zero_inplane
 from sacpose.checkpoint import save_model
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
@@ -176,7 +176,7 @@ def test_identity_scores_the_rendered_relative_angles_of_pairs_under_90_deg(scor
 
 def test_model_rows_are_what_predict_says_on_the_same_photos(scored):
     """The section's model path is sacpose.predict's: the same crop, canonical turn and unfolding."""
-    from pipeline.bop import read_bop
+    from pipeline.formats.bop import read_bop
     instances = {(i.obj_id, i.image_id): i for i in read_bop(scored["base"] / "lm").instances}
     rows = {(r["object_id"], r["pair_id"]): r for r in scored["rows"] if r["split"] == "linemod" and r["method"] == "sacpose"}
     gt = {(r["object_id"], r["pair_id"]): r for r in scored["rows"] if r["split"] == "linemod" and r["method"] == "identity"}
@@ -214,8 +214,8 @@ def test_sections_are_off_by_default(repo_root):
 
 def test_black_background_zeroes_the_photo_outside_the_mask(rendered, tmp_path):
     """background: black is predict's convention; keep leaves the photo's pixels (here: a grey wall)."""
-    from pipeline.real_eval import encode_photo
-    from pipeline.shards import decode_view
+    from pipeline.evaluation.real import encode_photo
+    from pipeline.pairs.shards import decode_view
     record = next(iter(rendered["records"].values()))
     rgb = cv2.imdecode(np.frombuffer(record["rgb_png"], np.uint8), cv2.IMREAD_COLOR)
     mask = cv2.imdecode(np.frombuffer(record["mask_png"], np.uint8), cv2.IMREAD_GRAYSCALE) > 127
@@ -245,8 +245,8 @@ def busy_photo(tmp_path, h=200, w=260, centre=(150, 90), axes=(30, 6)):
 def test_the_stored_crop_holds_every_pixel_the_model_crop_reads(tmp_path, turn, any_turn):
     """With background: keep, the model input from the packed crop equals the one from the whole photo:
     unturned and at the canonical turn (None) for evaluation, at any turn for training."""
-    from pipeline.real_eval import encode_photo
-    from pipeline.shards import decode_view
+    from pipeline.evaluation.real import encode_photo
+    from pipeline.pairs.shards import decode_view
     from sacpose.preprocess import canonical_turn_deg, prepare_view
     rgb, mask, view = busy_photo(tmp_path)
     h, w = mask.shape
@@ -265,7 +265,7 @@ def test_the_stored_crop_holds_every_pixel_the_model_crop_reads(tmp_path, turn, 
 
 
 def test_a_large_object_is_stored_downscaled_with_its_intrinsics(tmp_path):
-    from pipeline.real_eval import MAX_BOX_PX, encode_photo
+    from pipeline.evaluation.real import MAX_BOX_PX, encode_photo
     _, mask, view = busy_photo(tmp_path, h=900, w=1200, centre=(600, 450), axes=(400, 120))
     rows, cols = np.nonzero(mask)
     side = max(np.ptp(rows), np.ptp(cols)) + 1
@@ -279,7 +279,7 @@ def test_a_large_object_is_stored_downscaled_with_its_intrinsics(tmp_path):
 
 
 def test_the_report_page_shows_both_sections(scored, tmp_path, monkeypatch):
-    from pipeline import report
+    from pipeline.stages import report
     page = report.write_page(scored["eval"], scored["breakdown"], {}, tmp_path).read_text()
     section = scored["eval"]["linemod"]
     assert '<table id="linemod">' in page and '<table id="co3d">' in page

@@ -18,7 +18,7 @@ import pytest
 
 import netns
 from pipeline.params import load_params
-from pipeline.render_run import render_index
+from pipeline.rendering.run import render_index
 from test_render_stage import build_index, index_rows, shard_digests, write_params
 
 pytest.importorskip("ray")

@@ -18,12 +18,12 @@ import pytest
 import trimesh
 import yaml
 
-from pipeline.meshsets import INDEX_SCHEMA
+from pipeline.meshsets.index import INDEX_SCHEMA
 from pipeline.params import load_params
 from pipeline.files import sha256_file
-from pipeline.render_run import publish_views, render_index
-from pipeline.render_units import parse_part, select_part
-from pipeline.views import VIEW_SCHEMA, decode_mask, decode_rgb, read_views
+from pipeline.rendering.run import publish_views, render_index
+from pipeline.rendering.units import parse_part, select_part
+from pipeline.rendering.views import VIEW_SCHEMA, decode_mask, decode_rgb, read_views
 
 ROOT = Path(__file__).resolve().parents[1]
 RENDER = {"image_size": 64, "views_per_object": 8, "workers": 1, "seed": 3, "save_depth": False}
@@ -94,7 +94,7 @@ def shard_digests(out: Path) -> dict[str, str]:
 
 
 def stage_command(params: Path, index: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "pipeline.render", "--params", str(params), "--index", str(index),
+    return [sys.executable, "-m", "pipeline.stages.render", "--params", str(params), "--index", str(index),
             "--out", str(out), *extra]
 
 
@@ -252,8 +252,8 @@ def test_blender_stage_is_deterministic(tiny, tmp_path, engine):
 
 
 def test_depth_png_round_trip_in_millimetres():
-    from pipeline.render_units import ObjectTask
-    from pipeline.views import decode_depth, encode_views
+    from pipeline.rendering.tasks import ObjectTask
+    from pipeline.rendering.views import decode_depth, encode_views
     from render import RenderConfig, View, make_camera
 
     config = RenderConfig(image_size=16, save_depth=True)
@@ -270,7 +270,7 @@ def test_depth_png_round_trip_in_millimetres():
 def test_contact_sheet_shows_views_beside_masks(tiny, tmp_path):
     import cv2
 
-    from pipeline.views import contact_sheet_from_views
+    from pipeline.rendering.views import contact_sheet_from_views
 
     path = contact_sheet_from_views(tiny["reference"], tmp_path / "sheet.png", objects=3, views=2)
     sheet = cv2.imread(str(path))
@@ -280,8 +280,8 @@ def test_contact_sheet_shows_views_beside_masks(tiny, tmp_path):
 def test_the_pool_keeps_its_import_path_and_signature():
     import inspect
 
-    from pipeline import executors
-    from pipeline.executors import run_pool
+    from pipeline.rendering import executors
+    from pipeline.rendering.executors import run_pool
 
     assert run_pool is executors.run_pool
     assert list(inspect.signature(run_pool).parameters) == ["tasks", "config", "out_dir", "workers", "progress",
@@ -309,7 +309,7 @@ def test_publish_views_links_exactly_the_current_set(tiny, tmp_path):
 def _split_of(index: Path, path: Path) -> set[str]:
     """A split of the tiny index: cat_a unseen, one training object of cat_b, the rest in no split."""
     from pipeline.params import SplitConfig
-    from pipeline.splits import make_split, write_split
+    from pipeline.meshsets.splits import make_split, write_split
     document = make_split(index_rows(index), SplitConfig(test_categories=["cat_a"], val_fraction=0.0,
                                                          train_objects_per_category=1))
     write_split(document, path)
@@ -344,7 +344,7 @@ def test_with_a_split_only_its_objects_are_rendered_and_the_others_kept(tiny, tm
 
 
 def test_a_split_naming_objects_outside_the_index_is_a_clear_error(tiny, tmp_path):
-    from pipeline.splits import split_digest
+    from pipeline.meshsets.splits import split_digest
     _split_of(tiny["index"], tmp_path / "split.json")
     document = json.loads((tmp_path / "split.json").read_text())
     document["splits"]["test"]["objects"]["not_in_the_index"] = "cat_a"

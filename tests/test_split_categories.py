@@ -6,10 +6,10 @@ import pyarrow as pa
 import pytest
 import yaml
 
-from pipeline import split as split_stage
-from pipeline.meshsets import INDEX_SCHEMA, write_index
+from pipeline.stages import split as split_stage
+from pipeline.meshsets.index import INDEX_SCHEMA, write_index
 from pipeline.params import SplitConfig
-from pipeline.splits import LeakageError, SplitError, check_split, make_split, split_digest
+from pipeline.meshsets.splits import LeakageError, SplitError, check_split, make_split, split_digest
 from tests.synthetic_views import index_rows
 
 ROWS = index_rows({"chair": 10, "mug": 10, "lamp": 6, "car": 8, "bench": 4}, rejected=("mug_0003",))

@@ -98,6 +98,35 @@ def test_deps_cover_the_code_the_stage_runs(name):
     assert missing == [], f"dvc.yaml stage {name}: add to deps: {', '.join(missing)}"
 
 
+CODE_PACKAGES = ("pipeline", "render", "sacpose")
+
+
+def unused(files: set[Path], deps: list[str], root: Path = ROOT, packages=CODE_PACKAGES) -> list[str]:
+    """Code deps (files, or folders of Python files) holding a module outside the closure ``files``."""
+    closure = {f.relative_to(root) for f in files}
+    extra = []
+    for dep in deps:
+        if Path(dep).parts[0] not in packages:
+            continue  # data
+        path = root / dep
+        modules = [p.relative_to(root) for p in path.rglob("*.py")] if path.is_dir() else [Path(dep)]
+        extra += [str(m) for m in modules if m not in closure and "__pycache__" not in m.parts]
+    return sorted(extra)
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_deps_hold_no_code_the_stage_does_not_run(name):
+    """The other half of equality: a dep outside the closure would rerun the stage for nothing."""
+    stage = STAGES[name]
+    extra = unused(import_closure(stage_module(stage)), paths_of(stage.get("deps")))
+    assert extra == [], f"dvc.yaml stage {name}: remove from deps: {', '.join(extra)}"
+
+
+def test_the_meshes_stage_does_not_depend_on_the_render_executors():
+    closure = {p.relative_to(ROOT).as_posix() for p in import_closure(stage_module(STAGES["meshes"]))}
+    assert "pipeline/rendering/executors.py" not in closure and "pipeline/meshsets/sources.py" in closure
+
+
 @pytest.mark.parametrize("name", sorted(STAGES))
 def test_params_cover_the_sections_the_stage_reads(name):
     stage = STAGES[name]
@@ -119,3 +148,6 @@ def test_the_closure_follows_lazy_and_nested_imports(tmp_path):
     assert rel(import_closure("lazy", tmp_path)) == ["lazy.py", "lib/__init__.py", "lib/a.py", "lib/b.py", "lib/c.py"]
     assert uncovered(import_closure("app", tmp_path), ["lib", "app.py"], tmp_path) == []
     assert uncovered(import_closure("app", tmp_path), ["lib/b.py", "app.py"], tmp_path) == ["lib/__init__.py", "lib/c.py"]
+    code = ("lib", "app.py")  # a folder dep holding a module the closure lacks is reported, data is not
+    assert unused(import_closure("app", tmp_path), ["lib", "app.py", "data"], tmp_path, code) == ["lib/a.py"]
+    assert unused(import_closure("app", tmp_path), ["lib/b.py", "lib/c.py", "app.py"], tmp_path, code) == []

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.loader import PairDataset
-from pipeline import augment as aug
+from pipeline.pairs.loader import PairDataset
+from pipeline.pairs import augment as aug
 from tests.synthetic_views import MARKER, MARKER_RADIUS, OBJECTS, body_axes, build_packed
 
 

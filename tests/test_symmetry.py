@@ -4,8 +4,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from pipeline import procedural
-from pipeline.symmetry import angle_deg, appearance_symmetries, axis_rotation, symmetric_error_deg
+from pipeline.meshsets import procedural
+from pipeline.meshsets.symmetry import angle_deg, appearance_symmetries, axis_rotation, symmetric_error_deg
 
 
 def coloured(mesh, colour=(200, 200, 200, 255)):

@@ -41,7 +41,7 @@ def torchrun(node: str) -> str:
 
 def test_two_nodes_through_c10d_end_with_identical_weights(tmp_path):
     from pipeline.params import load_params
-    from pipeline.train import build_model
+    from pipeline.stages.train import build_model
     from sacpose.training import weights_digest
 
     nodes = [tmp_path / "node0", tmp_path / "node1"]

@@ -229,7 +229,7 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tmp_path):
 
 
 def test_per_epoch_scoring_subset_is_evenly_spaced_and_capped():
-    from pipeline.train import evenly_spaced
+    from pipeline.stages.train import evenly_spaced
     picked = evenly_spaced(4248, 1024)  # the default's validation pairs, train.val_pairs_per_epoch
     gaps = [b - a for a, b in zip(picked, picked[1:])]
     assert len(picked) == 1024 and picked[0] == 0 and min(gaps) >= 4 and max(gaps) <= 5

@@ -20,15 +20,16 @@ import pyarrow.compute  # noqa: F401 - pa.compute
 import pytest
 import yaml
 
-from pipeline.meshsets import INDEX_SCHEMA, MeshSetError, build_index, discover, read_index, write_index
-from pipeline.pack import pack
+from pipeline.meshsets.index import INDEX_SCHEMA, read_index, write_index
+from pipeline.meshsets.sources import build_index, discover
+from pipeline.meshsets.loading import MeshSetError
+from pipeline.pairs.packing import pack
 from pipeline.params import MeshesConfig, PackConfig, SplitConfig
-from pipeline.splits import make_split, write_split
+from pipeline.meshsets.splits import make_split, write_split
 from pipeline.files import sha256_file
-from pipeline.render_run import render_index
-from pipeline.views import decode_mask, decode_rgb, read_views
-from pipeline.views_release import (BLENDER_TO_OPENCV, ViewsReleaseError, check_index_backend,
-                                    export_views_release, index_rows)
+from pipeline.rendering.run import render_index
+from pipeline.rendering.views import decode_mask, decode_rgb, read_views
+from pipeline.formats.views_release import BLENDER_TO_OPENCV, ViewsReleaseError, check_index_backend, export_views_release, index_rows
 from render import RenderConfig
 from render.camera import look_at
 
@@ -269,7 +270,7 @@ def test_resume_after_kill_imports_only_missing_folders(tmp_path):
     reference = tmp_path / "reference"
     render_index(read_index(index), IMPORT, reference, progress=False)
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "pipeline.render", "--params", str(params), "--index", str(index),
+    command = [sys.executable, "-m", "pipeline.stages.render", "--params", str(params), "--index", str(index),
                "--out", str(out)]
     process = subprocess.Popen(command, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)},
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -296,7 +297,7 @@ def test_resume_after_kill_imports_only_missing_folders(tmp_path):
 def test_imported_renders_get_depth_from_the_mesh_beside_them(tmp_path):
     """Objaverse ships each object's .glb beside Zero123's renders: the import draws its depth at every stored
     pose, so training on them gets the same surface-point targets as on the project's renders."""
-    from pipeline.views import decode_depth
+    from pipeline.rendering.views import decode_depth
 
     mesh_rows = build_index(MeshesConfig(objects_per_category=1, categories=("mug", "chair")),
                             tmp_path / "meshes").to_pylist()

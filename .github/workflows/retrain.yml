@@ -80,7 +80,7 @@ jobs:
             .venv/bin/dvc metrics show --md
           } >> "$GITHUB_STEP_SUMMARY"
       - name: Regression gate
-        run: PATH="$PWD/.venv/bin:$PATH" python -m pipeline.gate
+        run: PATH="$PWD/.venv/bin:$PATH" python -m pipeline.stages.gate
       - uses: actions/upload-artifact@v4
         if: always()
         with:

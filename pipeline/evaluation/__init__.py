@@ -1,0 +1,1 @@
+"""Scoring: methods (the model and baselines) on packed pairs, real-image sections."""
