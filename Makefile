@@ -19,28 +19,28 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 .PHONY: setup repro test bench clean-venv
 
 setup: $(STAMP)
-	@bash scripts/system-deps.sh
+	@bash .ci/system-deps.sh
 
 # Reinstall only when the dependency declarations (or the extras) change.
 $(STAMP):
-	@bash scripts/system-deps.sh
+	@bash .ci/system-deps.sh
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt -e "$(PACKAGE)"
 	@rm -f $(VENV)/.installed*
 	@touch $@
 
 repro:
-	@if ls $(VENV)/.installed-*-$(DEPS_HASH) >/dev/null 2>&1; then bash scripts/system-deps.sh; \
+	@if ls $(VENV)/.installed-*-$(DEPS_HASH) >/dev/null 2>&1; then bash .ci/system-deps.sh; \
 	else $(MAKE) --no-print-directory setup EXTRAS=; fi
 	$(VENV)/bin/dvc repro
-	$(PY) scripts/scoreboard.py
+	$(PY) -m scripts.scoreboard
 
 test: setup
 	$(PY) -m pytest -q
 
 bench: setup
 	@mkdir -p metrics
-	@set -e; for b in bench/*.py; do echo "== $$b"; $(PY) $$b; done
+	@set -e; for b in $(filter-out __init__,$(basename $(notdir $(wildcard bench/*.py)))); do echo "== bench.$$b"; $(PY) -m bench.$$b; done
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,6 +1,6 @@
 """Loader throughput: packed shards against folders of PNG files, same pairs, same processing.
 
-    python bench/loader.py [--views data/views] [--size 224] [--workers 0 2] [--out metrics/bench_loader.json]
+    python -m bench.loader [--views data/views] [--size 224] [--workers 0 2] [--out metrics/bench_loader.json]
 
 Packs the training split of ``--views`` (the render output; synthetic 256 px views when
 there is none) with the default split/pack params into a scratch folder, then measures
@@ -41,15 +41,14 @@ import torch
 from torch.utils.data import DataLoader, default_collate
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from pipeline.pairs import augment as aug  # noqa: E402
-from pipeline.pairs.loader import PairDataset, PairSampler  # noqa: E402
-from pipeline.pairs.packing import ViewSource, pack  # noqa: E402
-from pipeline.params import PackConfig, SplitConfig  # noqa: E402
-from pipeline.pairs.shards import decode_view  # noqa: E402
-from pipeline.meshsets.splits import make_split, write_split  # noqa: E402
-from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view,  # noqa: E402
+from pipeline.pairs import augment as aug
+from pipeline.pairs.loader import PairDataset, PairSampler
+from pipeline.pairs.packing import ViewSource, pack
+from pipeline.params import PackConfig, SplitConfig
+from pipeline.pairs.shards import decode_view
+from pipeline.meshsets.splits import make_split, write_split
+from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view,
                                 to_tensor, warp)
 
 
@@ -89,7 +88,7 @@ class RenderFolderPairs(Timed, PairDataset):
                                          self._process_state()["backgrounds"])
         image, image_mask, _ = prepare_view(rgba, self.image_size, None, perturbation.theta_deg, background, uint8=True,
                                             principal_point=tuple(self.view_principal[view]))
-        return image, image_mask, fold_inplane(self.view_R[view], perturbation.theta_deg), 0.0  # no canonical turn
+        return image, image_mask, fold_inplane(self.view_R[view], perturbation.theta_deg), 0.0, None  # no canonical turn, no points
 
 
 class CropFolderPairs(Timed, PairDataset):

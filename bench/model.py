@@ -10,7 +10,7 @@ baseline of every ratio. MACs are counted with torch.utils.flop_counter.FlopCoun
 The paper reports 50.05 GMACs for its CroCo ViT-B model at N_kpt = 48 (48.52 / 49.28 / 50.82 at
 16 / 32 / 64); `croco_vitb_gmacs_by_n_kpt` gives ours.
 
-    python bench/model.py [--out metrics/bench_model.json] [--threads 2] [--rounds 3]
+    python -m bench.model [--out metrics/bench_model.json] [--threads 2] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -28,12 +27,11 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from dataclasses import replace  # noqa: E402
+from dataclasses import replace
 
-from pipeline.params import load_params  # noqa: E402
-from sacpose import LossConfig, SACPose, model_preset, random_rotations  # noqa: E402
-from sacpose.training import LossModule  # noqa: E402
+from pipeline.params import load_params
+from sacpose import LossConfig, SACPose, model_preset, random_rotations
+from sacpose.training import LossModule
 
 ABLATIONS = {"": {}, "+keypoints=dense": dict(keypoints="dense"),
              "+regression=dense": dict(regression="dense"), "+regression=global": dict(regression="global")}
@@ -136,13 +134,14 @@ def main() -> None:
     ap.add_argument("--out", default="metrics/bench_model.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--smoke", action="store_true", help="the default preset and params.yaml only, one call each (tests)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     # preset -> (train batch, inference calls per round, train steps per round)
-    plans = {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
+    plans = {"default": (2, 1, 1)} if args.smoke else {"default": (8, 10, 4), "croco_vitb": (2, 2, 1)}
     subjects = {preset + suffix: Subject(preset, kw, *plan)
-                for preset, plan in plans.items() for suffix, kw in ABLATIONS.items()}
+                for preset, plan in plans.items() for suffix, kw in ABLATIONS.items() if not (args.smoke and kw)}
     # What `make repro` trains (params.yaml); the previous CPU default (one answer per pair instead of
     # the four of test_time_views=mirror_swap, and the per-tensor AdamW step); the one before (matches between the 4x4 tokens, L_rec
     # and its decoder on); and that one with the paper's ray points, without the depth-supervised
@@ -151,8 +150,9 @@ def main() -> None:
     previous_model, previous_loss = (replace(params.model, match_grid=0, svd_centre=False),
                                      replace(params.loss, rec_weight=1.0, match_weight=5.0))
     subjects["params.yaml"] = Subject("params.yaml", {}, *plans["default"], model=SACPose(params.model, params.loss))
-    subjects["params.yaml+compile"] = Subject("params.yaml", {"train.compile": "always"}, *plans["default"],
-                                              model=SACPose(params.model, params.loss), compiled=True)
+    if not args.smoke:
+        subjects["params.yaml+compile"] = Subject("params.yaml", {"train.compile": "always"}, *plans["default"],
+                                                  model=SACPose(params.model, params.loss), compiled=True)
     subjects["previous default"] = Subject(
         "params.yaml", {"test_time_views": "given"}, *plans["default"],
         model=SACPose(replace(params.model, test_time_views="given"), params.loss), fused=False)
@@ -172,7 +172,7 @@ def main() -> None:
         v["ratio_to_default"] = {k: v[k] / base[k] for k in
                                  ("params_M", "gmacs_inference_per_pair", "cpu_latency_ms_per_pair", "train_step_s")}
     by_kpt = {}
-    for n in PAPER_GMACS:
+    for n in () if args.smoke else PAPER_GMACS:
         model = SACPose(model_preset("croco_vitb", n_kpt=n), LossConfig(geometry_weight=0.0, match_weight=0.0)).eval()
         one = make_batch(1, 224)
         by_kpt[n] = count_macs(lambda: model.predict_rotation(one["query"], one["ref"])) / 1e9
@@ -194,6 +194,8 @@ def main() -> None:
               f"{v['gmacs_train_forward_per_pair']:.3f} | {v['cpu_latency_ms_per_pair']:.1f} | "
               f"{v['train_step_s']:.3f} ({v['train_batch']}) | {v['train_pairs_per_s']:.1f} | "
               f"{v['ratio_to_default']['cpu_latency_ms_per_pair']:.1f} |")
+    if args.smoke:
+        return write_result(result, args.out)
     plain, compiled = variants["params.yaml"], variants["params.yaml+compile"]
     result["compile_step_ratio_to_params_yaml"] = compiled["train_step_s"] / plain["train_step_s"]
     print(f"train.compile: a step {result['compile_step_ratio_to_params_yaml']:.2f}x params.yaml's eager one "
@@ -201,9 +203,13 @@ def main() -> None:
           f"first step {compiled['first_step_s_with_compile']:.0f} s")
     print("croco_vitb GMACs by n_kpt (ours vs paper):",
           {n: (round(by_kpt[n], 2), PAPER_GMACS[n]) for n in PAPER_GMACS})
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_result(result, args.out)
+
+
+def write_result(result: dict, out: str) -> None:
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ What changed (tests pin both to the old results):
   - ``table_from_columns``: each binary column (the view crops, the depth) laid out from one join of its
     values instead of Arrow's builder.
 
-    python bench/pack.py [--views data/views] [--objects 120] [--rounds 3] [--out metrics/bench_pack.json]
+    python -m bench.pack [--views data/views] [--objects 120] [--rounds 3] [--out metrics/bench_pack.json]
 
 ``--views`` is a render output (the default run's ``data/views``); without one, synthetic 256 px views
 (tests/synthetic_views.py, with depth) stand in. The variants alternate over ``--rounds`` in one
@@ -29,10 +29,9 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import pipeline.stages.pack as pack  # noqa: E402
-import pipeline.pairs.shards as shards  # noqa: E402
-from pipeline.params import load_params  # noqa: E402
+import pipeline.pairs.packing as pack
+import pipeline.pairs.shards as shards
+from pipeline.params import load_params
 
 BASELINE = "before"
 

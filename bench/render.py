@@ -1,6 +1,6 @@
 """Benchmark of the render stage: views/s per backend, per process and for the pool.
 
-    python bench/render.py [--objects 48] [--out metrics/bench_render.json]
+    python -m bench.render [--objects 48] [--out metrics/bench_render.json]
                            [--sheet metrics/render_contact_sheet.png]
 
 Renders objects of the default procedural set (``data/meshes/index.parquet`` when it
@@ -41,26 +41,28 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from pipeline.meshsets.index import read_index
-from pipeline.meshsets.sources import build_index  # noqa: E402
+from pipeline.meshsets.sources import build_index
 from pipeline.meshsets.loading import load_normalized_mesh
-from pipeline.params import MeshesConfig  # noqa: E402
+from pipeline.params import MeshesConfig
 from pipeline.files import write_atomic
 from pipeline.rendering.run import render_index
 from pipeline.rendering.units import make_tasks, render_object, select_part
 from pipeline.rendering.views import contact_sheet_from_views
-from render import BlenderConfig, RenderConfig, make_renderer  # noqa: E402
+from render import BlenderConfig, RenderConfig, make_renderer
 
 TARGETS = {"pyrender": 60.0, "blender-workbench": 10.0}  # pool views/s on the 2-core box at 256 px
 
 
-def cases(objects: int) -> list[tuple[str, RenderConfig, int, int]]:
+def cases(objects: int, smoke: bool = False) -> list[tuple[str, RenderConfig, int, int]]:
     """(name, config, objects for the pool, objects for one process incl. one warm-up)."""
     base = RenderConfig()
     cycles = BlenderConfig(engine="cycles", samples=16)
+    if smoke:  # pyrender against its baseline on a few objects: the code paths, not the numbers
+        return [("pyrender-msaa-baseline", dataclasses.replace(base, antialias=True), objects, 2),
+                ("pyrender", base, objects, 2)]
     return [
         ("pyrender-msaa-baseline", dataclasses.replace(base, antialias=True), objects, 13),
         ("pyrender", base, objects, 13),
@@ -70,11 +72,12 @@ def cases(objects: int) -> list[tuple[str, RenderConfig, int, int]]:
     ]
 
 
-def index_rows(scratch: Path) -> list[dict]:
+def index_rows(scratch: Path, smoke: bool = False) -> list[dict]:
     index = ROOT / "data" / "meshes" / "index.parquet"
-    if index.is_file():
+    if index.is_file() and not smoke:
         return read_index(index, only_ok=False)
-    table = build_index(MeshesConfig(), scratch / "meshes")
+    config = MeshesConfig(categories=("mug", "chair"), objects_per_category=2, workers=1) if smoke else MeshesConfig()
+    table = build_index(config, scratch / "meshes")
     return table.to_pylist()
 
 
@@ -188,6 +191,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sheet", type=Path, default=ROOT / "metrics" / "render_contact_sheet.png")
     parser.add_argument("--ray-only", action="store_true", help="only the ray_vs_pool comparison")
     parser.add_argument("--ray-child", nargs=2, metavar=("SPEC", "OUT"), help=argparse.SUPPRESS)
+    parser.add_argument("--smoke", action="store_true", help="pyrender and its baseline on a few generated objects, no Ray (tests)")
     args = parser.parse_args(argv)
     if args.ray_child:
         return ray_child(*args.ray_child)
@@ -196,13 +200,13 @@ def main(argv=None) -> int:
                      "cpu_cores": workers, "load_average_at_start": list(os.getloadavg()), "cases": {}}
     with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
         scratch = Path(tmp)
-        rows = index_rows(scratch)
-        for name, config, count, single in cases(args.objects):
+        rows = index_rows(scratch, args.smoke)
+        for name, config, count, single in cases(args.objects, args.smoke):
             tasks = make_tasks(rows, config)
             chosen = select_part(tasks, (0, max(1, len(tasks) // count)))[:count]
             ids = {t.object_id for t in chosen}
             subset = [r for r in rows if r["object_id"] in ids]
-            if name == "pyrender":
+            if name == "pyrender" and not args.smoke:
                 results["ray_vs_pool"] = ray_against_pool(config, subset, workers, scratch / "ray")
                 print_ray(results["ray_vs_pool"])
             if args.ray_only:
@@ -230,7 +234,7 @@ def main(argv=None) -> int:
         case["ratio_to_baseline"] = {
             "per_process": round(case["per_process"]["views_per_s"] / baseline["per_process"]["views_per_s"], 3),
             "pool": round(case["pool"]["views_per_s"] / baseline["pool"]["views_per_s"], 3)}
-    results["targets"] = {name: {"pool_views_per_s": target,
+    results["targets"] = {} if args.smoke else {name: {"pool_views_per_s": target,
                                  "measured": results["cases"][name]["pool"]["views_per_s"],
                                  "steady": results["cases"][name]["pool"]["steady_views_per_s"],
                                  "met": results["cases"][name]["pool"]["views_per_s"] >= target}

@@ -5,7 +5,7 @@ from the same seed, trains on the same batches (random pairs in the loader's con
 points) and the variants alternate over rounds in one process, so load from other processes hits
 them alike. The ratio to the default is what a probe's extra or saved training time is judged by.
 
-    python bench/step_variants.py [--out metrics/bench_step_variants.json] [--threads 2] [--rounds 6]
+    python -m bench.step_variants [--out metrics/bench_step_variants.json] [--threads 2] [--rounds 6]
         [--variant NAME:key=value,key=value ...]
 
 Without ``--variant`` it measures the previous defaults and the sub-cell level against the current default (docs/probes.md).
@@ -18,7 +18,6 @@ import copy
 import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,12 +25,11 @@ from pathlib import Path
 import torch
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.model import PARAMS, make_batch  # noqa: E402
-from pipeline.params import load_params  # noqa: E402
-from sacpose import SACPose  # noqa: E402
-from sacpose.training import LossModule, make_optimizer, seed_everything  # noqa: E402
-from scripts.probe import apply_overrides  # noqa: E402
+from bench.model import PARAMS, make_batch
+from pipeline.params import load_params
+from sacpose import SACPose
+from sacpose.training import LossModule, make_optimizer, seed_everything
+from pipeline.params import apply_overrides
 
 BASELINE = "default"
 DEFAULT_VARIANTS = (  # against the fourteenth stop's default (0 interaction, 1 correspondence, 2 fine blocks)

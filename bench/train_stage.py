@@ -1,7 +1,7 @@
 """Training throughput of the train stage itself on the real shards: params.yaml against variants of its
 ``train:`` section (``--variant NAME:key=value,...``), alternating over rounds.
 
-    python bench/train_stage.py [--shards data/shards] [--split data/split.json] [--steps 200]
+    python -m bench.train_stage [--shards data/shards] [--split data/split.json] [--steps 200]
         [--rounds 2] [--variant NAME:key=value,key=value ...] [--out metrics/bench_train_stage.json]
 
 Each run is the stage's command (``python -m pipeline.stages.train``) over params.yaml with ``max_steps``
@@ -73,7 +73,8 @@ def main() -> None:
         args.out.write_text(json.dumps({"skipped": reason}, indent=1) + "\n")
         print(f"bench/train_stage.py skipped: {reason}")
         return
-    common = {"epochs": 1, "max_steps": args.steps, "log_every_steps": 10}
+    # epochs: enough that max_steps ends the run even on a small split; log at least once
+    common = {"epochs": 1000, "max_steps": args.steps, "log_every_steps": min(10, args.steps)}
     pairs_per_s: dict[str, list[float]] = {name: [] for name in variants}
     with tempfile.TemporaryDirectory(prefix="bench-train-stage-") as tmp:
         for r in range(args.rounds):

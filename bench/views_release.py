@@ -1,6 +1,6 @@
 """Benchmark of the views_release import: views/s beside pyrender's render rate, same machine, same run.
 
-    python bench/views_release.py [--objects 24] [--sizes 512 256] [--out metrics/bench_views_release.json]
+    python -m bench.views_release [--objects 24] [--sizes 512 256] [--out metrics/bench_views_release.json]
 
 For each image size (512 px is Zero123's): the render stage's pool renders ``--objects``
 procedural objects with pyrender (the baseline, ``render.antialias: false`` as in
@@ -22,15 +22,14 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from pipeline.files import write_atomic  # noqa: E402
-from pipeline.meshsets.sources import build_index  # noqa: E402
-from pipeline.params import MeshesConfig  # noqa: E402
-from pipeline.rendering.run import render_index  # noqa: E402
-from pipeline.formats.views_release import export_views_release, index_rows  # noqa: E402
-from render import RenderConfig  # noqa: E402
+from pipeline.files import write_atomic
+from pipeline.meshsets.sources import build_index
+from pipeline.params import MeshesConfig
+from pipeline.rendering.run import render_index
+from pipeline.formats.views_release import export_views_release, index_rows
+from render import RenderConfig
 
 
 def run(rows, config: RenderConfig, workers: int, out: Path) -> dict:

@@ -20,7 +20,7 @@ from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
 from sacpose.config import TrainConfig
 
-__all__ = ["Params", "ParamsError", "apply_profile", "load_params", "profile_overrides", "read_params_mapping",
+__all__ = ["Params", "ParamsError", "apply_overrides", "apply_profile", "load_params", "profile_overrides", "read_params_mapping",
            "section_digest"]
 
 
@@ -295,6 +295,25 @@ def profile_overrides(base: dict[str, Any], profile: dict[str, Any], prefix: str
             text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
             out.append(f"{prefix}{key}={text.removesuffix('...').strip()}")
     return out
+
+
+def apply_overrides(base: dict[str, Any], overrides: list[str], source: str = "-S") -> dict[str, Any]:
+    """``base`` with ``dvc exp run -S``-style ``key.sub=value`` overrides applied (values parsed as YAML;
+    the inverse of :func:`profile_overrides`). An unknown key is an error, as in a profile."""
+    profile: dict[str, Any] = {}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ParamsError(f"{source} {item!r}: expected key.sub=value")
+        node = profile
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        value = yaml.safe_load(text)
+        if isinstance(value, str) and re.fullmatch(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+", value):
+            value = float(value)  # 3e-4: a float in YAML 1.2 (and to dvc exp run -S), a string to PyYAML
+        node[leaf] = value
+    return apply_profile(base, profile, source)
 
 
 def load_params(path: str | Path = "params.yaml", sections: tuple[str, ...] = (),

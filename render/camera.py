@@ -1,6 +1,6 @@
 """Pinhole cameras in the OpenCV convention, and the protocol's camera sampler.
 
-Frames (``shared/reference/protocol.md``):
+Frames (``docs/protocol.md``):
 
 - camera frame: x right, y down, z forward (OpenCV);
 - ``R`` is world-to-camera: ``x_cam = R @ x_world + t`` with ``t = -R @ C``, ``C`` the

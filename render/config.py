@@ -1,6 +1,6 @@
 """Typed settings of the renderer (the ``render:`` section of ``params.yaml``).
 
-Defaults follow the benchmark protocol (``shared/reference/protocol.md``): 12 views per
+Defaults follow the benchmark protocol (``docs/protocol.md``): 12 views per
 object, camera direction uniform on the sphere, radius U[1.5, 2.2], looking at the
 origin, horizontal FoV 49.1 deg, square images. Angles are in degrees.
 """

@@ -1,6 +1,6 @@
 """Rotation geometry as pure, batched tensor functions (kornia style).
 
-Conventions (see protocol.md):
+Conventions (see docs/protocol.md):
 - Rotation matrices act on column vectors: x_b = R_ab @ x_a. Shapes are (..., 3, 3); every
   function accepts any number of leading batch dimensions, including none.
 - 6D representation (Zhou et al. 2019): the first two COLUMNS of R, concatenated:

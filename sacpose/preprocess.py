@@ -7,7 +7,7 @@ to float tensors in [0, 1], or keep uint8 (``uint8=True``, what the loader hands
 quarter of the bytes through worker queues, collate and host-to-device copies; the model
 converts with :func:`image_to_float` on its own device).
 
-Pixel convention (protocol.md): continuous image coordinates ``(u, v)`` with pixel
+Pixel convention (docs/protocol.md): continuous image coordinates ``(u, v)`` with pixel
 ``(row i, column j)`` covering ``[j, j+1) x [i, i+1)``; its centre is ``(j+0.5, i+0.5)`` and
 the principal point of a square image of side W is ``(W/2, W/2)``. All affines here are
 3x3 homogeneous maps between such coordinates; :func:`warp` converts them to OpenCV's

@@ -1,6 +1,6 @@
 """Collect `dvc exp show --json` into a markdown table of unseen-category metrics.
 
-    python scripts/exp_table.py [--json exps.json] > ablations.md
+    python -m scripts.exp_table [--json exps.json] > ablations.md
 
 Without --json it runs `dvc exp show --json` itself. Columns: experiment, the params that
 differ between experiments, then test mAE / Acc@15 / Acc@30 of the model.

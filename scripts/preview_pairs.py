@@ -1,19 +1,17 @@
 """Sheet of packed pairs turned to their canonical pose, as a model with model.canonical_inplane sees them.
 
-    python scripts/preview_pairs.py data/shards/test docs/pack_test_pairs_canonical.png [--image-size 96] [--pairs 5]
+    python -m scripts.preview_pairs data/shards/test docs/pack_test_pairs_canonical.png [--image-size 96] [--pairs 5]
 
 (`python -m pipeline.pairs.loader SPLIT_DIR` draws the pairs as packed.) Kept out of pipeline/ on
 purpose: the train stage depends on pipeline/pairs/loader.py, and a preview tool should not retrain.
 """
 import argparse
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.pairs.loader import PairDataset, preview  # noqa: E402
+from pipeline.pairs.loader import PairDataset, preview
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -1,6 +1,6 @@
 """Print the scoreboard of metrics/eval.json as a markdown table (what `make repro` ends with).
 
-    python scripts/scoreboard.py [metrics/eval.json]
+    python -m scripts.scoreboard [metrics/eval.json]
 """
 import json
 import sys

@@ -11,7 +11,7 @@ one phase that installs packages, so it runs outside the network namespace.
 
 ``scenario`` runs in a network namespace whose only interface is loopback: it starts moto's
 S3 server on 127.0.0.1 with IAM access control, pushes the team's meshes, then runs the
-workflow job (scripts/run_workflow.py) in fresh clones: first run, a second machine, a
+workflow job (.ci/run_workflow.py) in fresh clones: first run, a second machine, a
 learning-rate change, an added mesh, a gate baseline out of reach, wrong credentials and an
 unreachable endpoint. Each run's report (step outcomes, logs, wall times) and summary file
 go to ROOT/results.json for the test to check.
@@ -110,7 +110,7 @@ def runner_args(root: Path, name: str, secrets: dict) -> list[str]:
     run_dir.mkdir(parents=True)
     secrets_file = run_dir / "secrets.env"
     secrets_file.write_text("".join(f"{k}={v}\n" for k, v in secrets.items()))
-    return [sys.executable, str(ROOT / "scripts" / "run_workflow.py"), "--repo", str(root / "origin"),
+    return [sys.executable, str(ROOT / ".ci" / "run_workflow.py"), "--repo", str(root / "origin"),
             "--workspace", str(root / "runner" / "work" / "sacpose" / "sacpose"), "--user", USER,
             "--secrets", str(secrets_file), "--summary", str(run_dir / "summary.md"),
             "--tool-cache", str(root / "runner" / "toolcache"), "--cache-dir", str(root / "runner" / "cache"),

@@ -153,3 +153,19 @@ def test_a_stage_whose_section_is_missing_says_so_in_one_line_and_exits_2(tmp_pa
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines == [f"error: {path}: section split: missing (this stage reads it; see params.yaml)"], result.stderr
+
+
+def test_overrides_are_the_inverse_of_a_profiles_overrides_and_reject_unknown_keys(repo_root):
+    from pipeline.params import apply_overrides
+    base = yaml.safe_load((repo_root / "params.yaml").read_text())
+    profile = yaml.safe_load((repo_root / "profiles" / "paper.yaml").read_text())
+    assert apply_overrides(base, profile_overrides(base, profile)) == apply_profile(base, profile)
+    changed = apply_overrides(base, ["meshes.appearance={parts: 0.5, plain: 0.5}", "train.lr=3e-4"])
+    # a mapping merges into the base's (as a profile's does): the modes not named keep their weights
+    assert changed["meshes"]["appearance"] == {**base["meshes"]["appearance"], "parts": 0.5, "plain": 0.5}
+    assert changed["train"]["lr"] == 3e-4
+    assert base["train"]["lr"] != 3e-4  # the base is not changed in place
+    with pytest.raises(ParamsError, match=r"-S: train.lrr: not a key"):
+        apply_overrides(base, ["train.lrr=1"])
+    with pytest.raises(ParamsError, match="expected key.sub=value"):
+        apply_overrides(base, ["train.lr"])

@@ -1,7 +1,7 @@
 """.github/workflows/retrain.yml executed end to end against an S3 remote on loopback.
 
 tests/retrain_scenario.py does the work (see its docstring): the workflow's steps run through
-scripts/run_workflow.py as a non-root user in fresh clones, the S3 server is moto's server
+.ci/run_workflow.py as a non-root user in fresh clones, the S3 server is moto's server
 mode, and everything after the venv is built runs in a network namespace with loopback alone.
 Needs root (a user to create, a namespace to enter), like CI here.
 """

@@ -1,5 +1,5 @@
 # Scheduled retraining: rebuild what changed, gate on unseen-category metrics, share the cache.
-# Executed end to end by tests/test_retrain_workflow.py through scripts/run_workflow.py
+# Executed end to end by tests/test_retrain_workflow.py through .ci/run_workflow.py
 # (a local stand-in for the runner) against an S3 server on loopback.
 name: retrain
 on:
@@ -36,7 +36,7 @@ jobs:
       # Only the Debian packages need root. The rest runs as the runner user, so the venv is
       # its own and python3.11 is the one setup-python put on its PATH (sudo would drop it).
       - name: System packages (root)
-        run: sudo bash scripts/system-deps.sh
+        run: sudo bash .ci/system-deps.sh
       - name: Set up the venv
         run: make setup EXTRAS=s3
       - name: Configure the remote
@@ -68,7 +68,7 @@ jobs:
         if: env.DVC_REMOTE_URL != ''
         run: |
           .venv/bin/dvc push --run-cache
-          .venv/bin/python scripts/push_uncached_outputs.py
+          .venv/bin/python .ci/push_uncached_outputs.py
       - name: Metrics against the default branch
         run: |
           {

@@ -22,7 +22,7 @@ from the renders is only what the shard holds:
   temporary shards hold one group's photos;
 - no fixed perturbation (no in-plane turn, no pasted background): a photo is scored as taken.
 
-Protocols (protocol.md): LINEMOD pairs two images of one object whose relative angle is
+Protocols (docs/protocol.md): LINEMOD pairs two images of one object whose relative angle is
 under ``max_pair_angle_deg`` once each camera's in-plane angle (the first ZXZ Euler angle)
 is zeroed; ``pairs_per_object`` drawn from (seed, object); metrics per object, then their
 mean over objects. CO3D pairs random distinct frames of each sequence (RelPose++),

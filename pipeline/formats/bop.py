@@ -3,7 +3,7 @@
 (The writer of the render's views as BOP is ``pipeline.formats.real_export``: the evaluation reads
 photos without depending on the render stack.)
 
-Layout (protocol.md, "Data formats and protocols")::
+Layout (docs/protocol.md, "Data formats and protocols")::
 
     <root>/<split>/<scene>/scene_camera.json   per image: cam_K (row-major 3x3), depth_scale
                           /scene_gt.json       per image: [{cam_R_m2c, cam_t_m2c (mm), obj_id}, ...]

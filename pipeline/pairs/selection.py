@@ -1,4 +1,4 @@
-"""Query/reference pair selection for one object's views (protocol.md).
+"""Query/reference pair selection for one object's views (docs/protocol.md).
 
 A candidate pair is an *ordered* pair (query q, reference r) of two different views of the
 same object whose relative rotation angle is below ``pack.max_pair_angle_deg`` and whose

@@ -124,7 +124,7 @@ def metrics_table(report: dict) -> str:
     return f"<table id=\"metrics\">{head}{''.join(cells)}</table>"
 
 
-# The paper's rows beside the real-image sections: (mAE, Acc@30 %, Acc@15 %), protocol.md's tables.
+# The paper's rows beside the real-image sections: (mAE, Acc@30 %, Acc@15 %), docs/protocol.md's tables.
 PUBLISHED = {
     "linemod": {"SAC-Pose": (27.2, 76.2, 41.8), "DVMNet": (36.8, 55.1, 23.8), "3DAHV": (41.7, 61.5, 29.9),
                 "SuperGlue": (64.8, 26.2, 14.3)},

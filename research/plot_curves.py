@@ -1,36 +1,36 @@
 """Learning curves of training probes side by side: train-subset, validation and test mAE against step.
 
-    python scripts/plot_probes.py docs/probes/base.json docs/probes/matchW.json --out docs/probes_curves.png
+    python -m research plot docs/probes/base.json docs/probes/matchW.json --out docs/probes_curves.png
                                   [--x pairs]
 
 ``--x pairs``: against training pairs seen (step x the probe's ``train.batch_size``, params.yaml's
 when the probe does not override it), for probes of different batch sizes.
 
-Each JSON is what ``scripts/probe.py`` writes (``curve``: rows with step, train_mae, val_mae, test_mae).
+Each JSON is what ``python -m research train`` writes (``curve``: rows with step, train_mae, val_mae, test_mae).
 """
 from __future__ import annotations
 
 import argparse
+
 import json
-import sys
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+COMMAND = "plot"  # python -m research COMMAND
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=f"python -m research {COMMAND}", description=__doc__.splitlines()[0])
     parser.add_argument("probes", nargs="+", type=Path)
     parser.add_argument("--out", type=Path, default=Path("docs/probes_curves.png"))
     parser.add_argument("--x", choices=("step", "pairs"), default="step")
     parser.add_argument("--splits", default="train,val,test",
                         help="comma-separated curve keys to plot, one panel each (e.g. val,test,dev,plain)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     splits = args.splits.split(",")
     from pipeline.params import load_params
     default_batch = load_params(Path(__file__).resolve().parents[1] / "params.yaml").train.batch_size

@@ -1,7 +1,7 @@
 """Where a training step's time goes: the loader, forward, backward and optimiser of params.yaml's model
 on real batches, and the operators that cost most (torch.profiler, self CPU time).
 
-    python scripts/step_profile.py data/shards/train [--steps 30] [--threads 2] [-S model.match_grid=16]
+    python -m research profile data/shards/train [--steps 30] [--threads 2] [-S model.match_grid=16]
 
 Prints median milliseconds per phase over ``--steps`` steps after ``--warmup`` and the top operators;
 ``--out`` writes them as JSON.
@@ -9,25 +9,25 @@ Prints median milliseconds per phase over ``--steps`` steps after ``--warmup`` a
 from __future__ import annotations
 
 import argparse
+
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.pairs.loader import augment_options, make_loader  # noqa: E402
-from pipeline.params import load_params  # noqa: E402
-from sacpose.model import SACPose  # noqa: E402
-from sacpose.training import LossModule, make_optimizer, seed_everything  # noqa: E402
-from scripts.probe import apply_overrides  # noqa: E402
+from pipeline.pairs.loader import augment_options, make_loader
+from pipeline.params import apply_overrides, load_params
+from sacpose.model import SACPose
+from sacpose.training import LossModule, make_optimizer, seed_everything
+
+COMMAND = "profile"  # python -m research COMMAND
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=f"python -m research {COMMAND}", description=__doc__.splitlines()[0])
     parser.add_argument("train_dir", type=Path)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=5)
@@ -35,7 +35,7 @@ def main() -> int:
     parser.add_argument("--top", type=int, default=25)
     parser.add_argument("-S", "--set", action="append", default=[], help="params override key=value")
     parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     raw = apply_overrides(yaml.safe_load(Path("params.yaml").read_text()), args.set)
     tmp = Path("/tmp/step-profile-params.yaml")

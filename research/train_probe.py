@@ -1,6 +1,6 @@
 """A training probe: train params.yaml (plus overrides) for a number of steps and log a learning curve.
 
-    python scripts/probe.py --name objpts --steps 1500 --eval-every 300 -S model.points=object -S loss.geometry_weight=1
+    python -m research train --name colour50 --steps 1500 --eval-every 500 -S train.augment_colour_p=0.5
 
 Every ``--eval-every`` steps it scores a fixed subset of the training pairs (no augmentation,
 the model in eval mode), the validation pairs (seen categories, other objects) and the test
@@ -11,6 +11,7 @@ so curves over the same steps compare like for like.
 from __future__ import annotations
 
 import argparse
+
 import json
 import logging
 import time
@@ -20,32 +21,26 @@ import torch
 import yaml
 
 from pipeline.pairs.loader import augment_options, make_loader
-from pipeline.params import load_params
+from pipeline.params import apply_overrides, load_params
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose
-from sacpose.training import (LossModule, compile_step, make_ema, make_optimizer, make_schedule, optimisation_step,
-                              rotation_errors, seed_everything, to_device)
+from sacpose.training import (
+    LossModule,
+    compile_step,
+    make_ema,
+    make_optimizer,
+    make_schedule,
+    optimisation_step,
+    rotation_errors,
+    seed_everything,
+    to_device,
+)
+
+COMMAND = "train"  # python -m research COMMAND
 
 
-def parse_value(text: str):
-    return yaml.safe_load(text)
-
-
-def apply_overrides(raw: dict, overrides: list[str]) -> dict:
-    for item in overrides:
-        key, value = item.split("=", 1)
-        node = raw
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node[part]
-        if leaf not in node:
-            raise SystemExit(f"unknown params key {key}")
-        node[leaf] = parse_value(value)
-    return raw
-
-
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=f"python -m research {COMMAND}", description=__doc__.splitlines()[0])
     parser.add_argument("--name", required=True)
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--eval-every", type=int, default=300)
@@ -58,7 +53,7 @@ def main() -> int:
     parser.add_argument("--extra", action="append", default=[],
                         help="NAME=DIR: a further packed split scored at every evaluation (e.g. the development set)")
     parser.add_argument("-S", "--set", action="append", default=[], help="params override key=value")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)

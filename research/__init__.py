@@ -1,0 +1,1 @@
+"""Research probes, one harness: `python -m research {train,plot,profile} ...` (docs/probes.md)."""

@@ -1,0 +1,24 @@
+"""python -m research {train,plot,profile} ...: the research probes behind docs/probes.md.
+
+    train    train params.yaml (with -S overrides) for some steps, scoring fixed subsets: a learning curve
+    plot     learning curves of several probes side by side
+    profile  where a training step's time goes (loader, forward, backward, optimiser; top operators)
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in COMMANDS:
+        print(__doc__, file=sys.stderr)
+        return 2
+    return importlib.import_module(COMMANDS[argv[0]]).main(argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
