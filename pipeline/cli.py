@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.config import ParamsError
+from pipeline.inert import warn_inert
 from pipeline.params import Params, load_params
 
 
@@ -25,7 +26,8 @@ def start_stage(parser: argparse.ArgumentParser, argv=None,
     """Parse arguments, configure logging and load the validated params.
 
     ``sections`` are the params sections the stage reads (dvc.yaml lists them as its params);
-    each must be present in the file.
+    each must be present in the file. Their keys that the other settings make inert are named in
+    one warning line (:mod:`pipeline.inert`).
 
     A params error ends the stage with its one-line message on stderr and exit code 2 (as
     argparse does for a bad argument), not a traceback.
@@ -33,10 +35,12 @@ def start_stage(parser: argparse.ArgumentParser, argv=None,
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        return args, load_params(args.params, sections)
+        params = load_params(args.params, sections)
     except ParamsError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
+    warn_inert(params, tuple(s.split(".")[0] for s in sections), logging.getLogger("pipeline.params"))
+    return args, params
 
 
 def add_path(parser: argparse.ArgumentParser, flag: str, help: str) -> None:

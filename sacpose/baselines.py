@@ -1,6 +1,7 @@
 """Baselines scored on exactly the pairs the model sees.
 
-- ``identity``: dR = I, the floor every method must beat.
+- ``identity`` (dR = I, the floor every method must beat) and ``canonical`` are evaluate's own
+  (``pipeline.evaluation.scoring``): they need no image.
 - ``sift``: OpenCV SIFT, Lowe's ratio test, the essential matrix with RANSAC from the known
   (crop-adjusted) intrinsics and ``recoverPose``. ``recoverPose`` returns R with
   x_2 = R x_1 + t for camera 1 = query and camera 2 = reference, which is dR's convention.
@@ -20,21 +21,6 @@ class BaselineResult:
     dR: np.ndarray           # (3, 3) predicted query-to-reference rotation
     matches: int             # inlier-candidate matches after the ratio test
     fallback: bool           # True when too few matches: the pair counts as identity
-
-
-def crop_intrinsics(K: np.ndarray, box_xy: tuple[float, float], box_side: float, out_size: int) -> np.ndarray:
-    """Intrinsics after cropping the square box at ``box_xy`` (top-left) and resizing to ``out_size``."""
-    scale = out_size / box_side
-    K2 = np.asarray(K, dtype=np.float64).copy()
-    K2[0, 0] *= scale
-    K2[1, 1] *= scale
-    K2[0, 2] = (K2[0, 2] - box_xy[0]) * scale
-    K2[1, 2] = (K2[1, 2] - box_xy[1]) * scale
-    return K2
-
-
-def identity(*_args, **_kwargs) -> BaselineResult:
-    return BaselineResult(np.eye(3), 0, False)
 
 
 class SiftBaseline:

@@ -191,3 +191,11 @@ def input_views(views_dir: Path) -> dict[tuple[str, int], dict]:
         for row in pa.ipc.open_file(pa.memory_map(str(path))).read_all().to_pylist():
             out[(row["object_id"], row["view"])] = row
     return out
+
+
+def decode_depth_png(data: bytes) -> np.ndarray:
+    """(H, W) float32 depth in world units of a view's ``depth_png``: the render's encoding read back
+    independently of the loader (which decodes crops: ``pipeline.pairs.shards.decode_depth_crop``)."""
+    import cv2
+    from pipeline.pairs.shards import DEPTH_SCALE
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32) / DEPTH_SCALE

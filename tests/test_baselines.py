@@ -9,7 +9,7 @@ from PIL import Image
 from render import RenderConfig, make_renderer
 from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting
-from sacpose.baselines import SiftBaseline, crop_intrinsics, identity
+from sacpose.baselines import SiftBaseline
 from sacpose.geometry import angular_error_deg
 
 
@@ -52,15 +52,20 @@ def test_sift_recovers_a_known_rotation(rendered_pair):
 
 
 def test_sift_on_a_crop_uses_crop_adjusted_intrinsics(rendered_pair):
+    """The intrinsics evaluate gives SIFT for a model-style crop (the crop transform times K, as
+    pipeline.evaluation.scoring.sift_view computes them) recover the rotation; the full image's K does not."""
+    from sacpose.preprocess import prepare_view
     (cam_q, cam_r), (view_q, view_r) = rendered_pair
-    box_xy, side, out = (40.0, 30.0), 180.0, 224
-    def crop(img):
-        return np.asarray(Image.fromarray(img[30:210, 40:220]).resize((out, out), Image.BILINEAR))
-    K_crop_q = crop_intrinsics(cam_q.K, box_xy, side, out)
-    K_crop_r = crop_intrinsics(cam_r.K, box_xy, side, out)
-    result = SiftBaseline()(crop(view_q.rgb), crop(view_r.rgb), K_crop_q, K_crop_r)
-    error = angular_error_deg(torch.from_numpy(cam_r.R @ cam_q.R.T), torch.from_numpy(result.dR)).item()
-    assert error < 4.0
+    crops = []
+    for view in (view_q, view_r):
+        rgba = np.dstack([view.rgb, (view.mask > 0).astype(np.uint8) * 255])
+        image, mask, transform = prepare_view(rgba, 224, rgba.shape[0])
+        crops.append(((image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8), mask[0].numpy() > 0.5, transform))
+    (crop_q, _, T_q), (crop_r, _, T_r) = crops
+    dR_gt = torch.from_numpy(cam_r.R @ cam_q.R.T)
+    result = SiftBaseline()(crop_q, crop_r, T_q @ cam_q.K, T_r @ cam_r.K)
+    assert angular_error_deg(dR_gt, torch.from_numpy(result.dR)).item() < 4.0
+    assert not np.allclose(T_q @ cam_q.K, cam_q.K)  # the crop does move and scale the principal point
 
 
 def test_sift_without_texture_falls_back_to_identity():
@@ -68,4 +73,3 @@ def test_sift_without_texture_falls_back_to_identity():
     K = intrinsics(128, 49.1)
     result = SiftBaseline()(blank, blank, K, K)
     assert result.fallback and np.array_equal(result.dR, np.eye(3))
-    assert np.array_equal(identity().dR, np.eye(3))

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.formats.bop import BopError, object_label, object_name, read_bop, resolve_object_ids
+from pipeline.formats.bop import BopError, object_label, read_bop, resolve_object_ids
 from pipeline.formats.real_export import export_bop
 from tests.real_fixtures import intrinsics, rendered, rotation  # noqa: F401 - rendered is a fixture
 
@@ -61,7 +61,7 @@ def test_models_are_written_in_millimetres(bop):
 
 def test_object_filter_and_names():
     assert resolve_object_ids(["cat", "benchvise", "cam", "driller", "duck"]) == [6, 2, 4, 8, 9]
-    assert resolve_object_ids(["12"]) == [12] and object_name(12) == "holepuncher" and object_name(42) == "obj_000042"
+    assert resolve_object_ids(["12"]) == [12] and resolve_object_ids(["holepuncher"]) == [12]
     assert object_label("cat") == "cat" and object_label("6") == "obj_000006"
     with pytest.raises(BopError, match="'kettle'"):
         resolve_object_ids(["kettle"])

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 import trimesh
 import yaml
 
@@ -207,7 +208,23 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
     # the experiment's commit holds its metrics (git-tracked, cache: false), so exp show has numbers
     experiment = _find(json.loads(shown), lambda d: d.get("name") == "external")
     scores = _find(experiment, lambda d: "metrics/eval.json" in d)["metrics/eval.json"]["data"]
-    assert 0 <= scores["test"]["sacpose"]["mae_deg"] <= 180
+    # the numbers are this experiment's: its test pairs are the cones' (3 objects), packed in the workspace
+    manifest = json.loads((workdir / "data" / "shards" / "test" / "manifest.json").read_text())
+    assert manifest["counts"]["objects"] == len(formats)
+    for method in ("sacpose", "identity"):
+        assert scores["test"][method]["pairs"] == manifest["counts"]["pairs"] > 0
+    breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
+    assert list(breakdown["test"]["sacpose"]["per_category"]) == ["cone"]
+    assert scores["test"]["identity"]["mae_deg"] == pytest.approx(_mean_pair_angle(workdir / "data" / "shards" / "test"))
+
+
+def _mean_pair_angle(split_dir: Path) -> float:
+    """The identity baseline's mAE from first principles: the mean ground-truth angle of the packed pairs."""
+    from pipeline.pairs.loader import PairDataset
+    from sacpose.geometry import angular_error_deg
+    dataset = PairDataset(split_dir, 32, augment=False, canonical=False)
+    dR = torch.stack([dataset[i]["dR"] for i in range(len(dataset))])
+    return float(angular_error_deg(dR, torch.eye(3).expand_as(dR)).mean())
 
 
 def test_experiment_on_imported_views_release_renders(tiny_repo, tmp_path):

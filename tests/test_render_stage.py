@@ -253,7 +253,8 @@ def test_blender_stage_is_deterministic(tiny, tmp_path, engine):
 
 def test_depth_png_round_trip_in_millimetres():
     from pipeline.rendering.tasks import ObjectTask
-    from pipeline.rendering.views import decode_depth, encode_views
+    from pipeline.rendering.views import encode_views
+    from tests.synthetic_views import decode_depth_png as decode_depth
     from render import RenderConfig, View, make_camera
 
     config = RenderConfig(image_size=16, save_depth=True)

@@ -297,7 +297,7 @@ def test_resume_after_kill_imports_only_missing_folders(tmp_path):
 def test_imported_renders_get_depth_from_the_mesh_beside_them(tmp_path):
     """Objaverse ships each object's .glb beside Zero123's renders: the import draws its depth at every stored
     pose, so training on them gets the same surface-point targets as on the project's renders."""
-    from pipeline.rendering.views import decode_depth
+    from tests.synthetic_views import decode_depth_png as decode_depth
 
     mesh_rows = build_index(MeshesConfig(objects_per_category=1, categories=("mug", "chair")),
                             tmp_path / "meshes").to_pylist()

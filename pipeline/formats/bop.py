@@ -71,11 +71,6 @@ class BopRead:
     skipped: Counter = field(default_factory=Counter)  # reason -> instances left out
 
 
-def object_name(obj_id: int) -> str:
-    """``cat`` for LINEMOD's id 6; other ids as ``obj_000042`` (LINEMOD's names only fit LINEMOD)."""
-    return LM_OBJECTS.get(obj_id, f"obj_{obj_id:06d}")
-
-
 def object_label(name: str) -> str:
     """How an entry of ``linemod.objects`` labels its rows: a name as given, an id as ``obj_000006``."""
     return f"obj_{int(name):06d}" if name.isdigit() else name

@@ -149,14 +149,6 @@ def decode_mask(data: bytes) -> np.ndarray:
     return image > 127
 
 
-def decode_depth(data: bytes) -> np.ndarray:
-    """(H, W) float32 depth in world units (0 = background) of a ``depth_png`` value."""
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ValueError("not a decodable PNG")
-    return image.astype(np.float32) / DEPTH_SCALE
-
-
 def contact_sheet_from_views(out_dir: Path, path: Path, objects: int = 12, views: int = 6) -> Path:
     """A PNG of ``objects`` objects (one per category first): per row an object's views, each beside its mask."""
     from render.contact_sheet import contact_sheet
