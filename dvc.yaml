@@ -34,6 +34,7 @@ stages:
       - pipeline/files.py
       - pipeline/formats/__init__.py
       - pipeline/formats/views_release.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/index.py
       - pipeline/meshsets/loading.py
@@ -79,6 +80,7 @@ stages:
       - pipeline/files.py
       - pipeline/formats/__init__.py
       - pipeline/formats/views_release.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/index.py
       - pipeline/meshsets/loading.py
@@ -115,6 +117,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/index.py
       - pipeline/meshsets/splits.py
@@ -139,6 +142,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/splits.py
       - pipeline/pairs/__init__.py
@@ -172,6 +176,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/inert.py
       - pipeline/pairs/__init__.py
       - pipeline/pairs/augment.py
       - pipeline/pairs/loader.py
@@ -195,12 +200,10 @@ stages:
       - sacpose/keypoints.py
       - sacpose/losses.py
       - sacpose/mask_head.py
-      - sacpose/matching.py
       - sacpose/metrics.py
       - sacpose/model.py
       - sacpose/perceptual.py
       - sacpose/preprocess.py
-      - sacpose/refine.py
       - sacpose/rope.py
       - sacpose/training.py
     params:
@@ -231,6 +234,7 @@ stages:
       - pipeline/files.py
       - pipeline/formats/__init__.py
       - pipeline/formats/views_release.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/index.py
       - pipeline/meshsets/loading.py
@@ -287,6 +291,7 @@ stages:
       - pipeline/formats/bop.py
       - pipeline/formats/co3d.py
       - pipeline/formats/real_views.py
+      - pipeline/inert.py
       - pipeline/meshsets/__init__.py
       - pipeline/meshsets/symmetry.py
       - pipeline/pairs/__init__.py
@@ -314,12 +319,10 @@ stages:
       - sacpose/keypoints.py
       - sacpose/losses.py
       - sacpose/mask_head.py
-      - sacpose/matching.py
       - sacpose/metrics.py
       - sacpose/model.py
       - sacpose/perceptual.py
       - sacpose/preprocess.py
-      - sacpose/refine.py
       - sacpose/rope.py
       - sacpose/training.py
     params:
@@ -356,6 +359,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/inert.py
       - pipeline/pairs/__init__.py
       - pipeline/pairs/augment.py
       - pipeline/pairs/loader.py

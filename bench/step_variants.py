@@ -8,7 +8,7 @@ them alike. The ratio to the default is what a probe's extra or saved training t
     python -m bench.step_variants [--out metrics/bench_step_variants.json] [--threads 2] [--rounds 6]
         [--variant NAME:key=value,key=value ...]
 
-Without ``--variant`` it measures the previous defaults and the sub-cell level against the current default (docs/probes.md).
+Without ``--variant`` it measures the previous defaults against the current default (docs/probes.md).
 """
 
 from __future__ import annotations
@@ -36,7 +36,6 @@ DEFAULT_VARIANTS = (  # against the fourteenth stop's default (0 interaction, 1 
     "thirteenth:model.interaction_depth=1,model.fine_depth=1",
     "tenth:model.interaction_depth=2,model.correspondence_depth=3,model.fine_depth=0",
     "mlp2:model.mlp_ratio=2",
-    "refine16:model.refine_grid=16",
 )
 
 
@@ -105,7 +104,7 @@ def main() -> None:
             raise SystemExit(f"variant {name}: changes model.image_size; this bench feeds every variant the same images")
         own = batches if params.model.points_grid == base.model.points_grid else [  # the same images and
             make_batch(base.train.batch_size, base.model.image_size, params.model.points_grid)  # rotations, the
-            for _ in range(args.steps)]  # surface points on the variant's own grid (model.refine_grid)
+            for _ in range(args.steps)]  # surface points on the variant's own grid (model.match_grid)
         variants[name] = Variant(name, params, own)
     for v in variants.values():  # warm-up
         v.step(v.batches[0])

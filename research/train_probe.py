@@ -27,7 +27,6 @@ from sacpose.model import SACPose
 from sacpose.training import (
     LossModule,
     compile_step,
-    make_ema,
     make_optimizer,
     make_schedule,
     optimisation_step,
@@ -85,13 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     from dataclasses import replace
     schedule = make_schedule(optimizer, replace(cfg, epochs=epochs, max_steps=args.steps), steps_per_epoch)
     curve, step, start = [], 0, time.perf_counter()
-    ema = make_ema(model, cfg.ema_decay)
 
     def evaluate():
         row = {"step": step, "seconds": round(time.perf_counter() - start, 1)}
         for name, loader in fixed.items():
-            s = summarise_errors(rotation_errors(model if ema is None else ema.module, loader, torch.device("cpu"),
-                                                   views="given")["error_deg"])
+            s = summarise_errors(rotation_errors(model, loader, torch.device("cpu"), views="given")["error_deg"])
             row[f"{name}_mae"], row[f"{name}_acc30"], row[f"{name}_acc15"] = s["mae_deg"], s["acc30"], s["acc15"]
         curve.append(row)
         logging.info("%s", row)
@@ -105,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         train_loader.dataset.set_epoch(epoch)
         model.train()
         for batch in train_loader:
-            losses = optimisation_step(net, to_device(batch, torch.device("cpu")), step, optimizer, schedule, cfg, ema,
+            losses = optimisation_step(net, to_device(batch, torch.device("cpu")), step, optimizer, schedule, cfg,
                                        compiled)
             step += 1
             if step % 50 == 0:
@@ -118,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.save:
         from pipeline.config import to_mapping
         from sacpose.checkpoint import save_model
-        save_model(args.save, model if ema is None else ema.module, to_mapping(params), probe=args.name)
+        save_model(args.save, model, to_mapping(params), probe=args.name)
     out = Path("probes") / f"{args.name}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"name": args.name, "overrides": args.set, "steps": args.steps, "curve": curve}, indent=1))

@@ -34,8 +34,8 @@ class PatchEmbed(nn.Module):
         super().__init__()
         self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
-        return self.proj(img).flatten(2).transpose(1, 2), {}  # (B, N, C); no finer map
+    def forward(self, img: torch.Tensor, stem_side: int = 0) -> tuple[torch.Tensor, None]:
+        return self.proj(img).flatten(2).transpose(1, 2), None  # (B, N, C); no finer map
 
 
 class ConvPatchEmbed(nn.Module):
@@ -60,14 +60,14 @@ class ConvPatchEmbed(nn.Module):
 
         self.widths = widths
 
-    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
-        """-> tokens (B, N, C) and the stem's output at each side in ``keep``, {side: (B, Cs, side, side)}."""
-        x, kept = img, {}
+    def forward(self, img: torch.Tensor, stem_side: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """-> tokens (B, N, C) and the stem's map (B, Cs, stem_side, stem_side) (None for stem_side 0)."""
+        x, stem_map = img, None
         for layer in self.stem:
             x = layer(x)
-            if x.shape[-1] in keep:
-                kept[x.shape[-1]] = x  # ends as the last layer's output at that size: the stage's
-        return self.proj(x).flatten(2).transpose(1, 2), kept
+            if x.shape[-1] == stem_side:
+                stem_map = x  # ends as the last layer's output at that size: the stage's
+        return self.proj(x).flatten(2).transpose(1, 2), stem_map
 
 
 class ViTBackbone(nn.Module):
@@ -88,18 +88,18 @@ class ViTBackbone(nn.Module):
         """Channels of the conv stem's map at size x size."""
         return self.patch_embed.widths[(self.image_size // size).bit_length() - 2]
 
-    def forward(self, img: torch.Tensor, keep: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
-        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and the conv stem's map at each side
-        in ``keep``: {side: (B, Cs, side, side)} (model.match_grid, model.refine_grid)."""
+    def forward(self, img: torch.Tensor, stem_side: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and the conv stem's map at side
+        ``stem_side`` (B, Cs, stem_side, stem_side) (model.match_grid; None for 0 or a linear embedding)."""
         if img.shape[-3:] != (3, self.image_size, self.image_size):
             raise ValueError(f"backbone expects (B, 3, {self.image_size}, {self.image_size}) images, "
                              f"got {tuple(img.shape)}")
         img = (img - self.mean) / self.std
-        x, kept = self.patch_embed(img, keep)  # (B, N, C)
+        x, stem_map = self.patch_embed(img, stem_side)  # (B, N, C)
         rope = self.rope(self.pos)  # once per forward, shared by every block
         for blk in self.enc_blocks:
             x = blk(x, rope)
-        return self.enc_norm(x), kept  # (B, N, C)
+        return self.enc_norm(x), stem_map  # (B, N, C)
 
 
 def _read_state_dict(path: str) -> dict[str, torch.Tensor]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -21,25 +22,72 @@ from .model import SACPose
 
 FORMAT_VERSION = 1
 # Fields added after files of this version were written, with the value that builds those files'
-# models (a field's default may since have changed: model.match_grid defaults to 8 now).
+# models (a field's default may since have changed: model.match_grid defaults to 8 now). Some were
+# removed since (FIELDS_REMOVED): a file lacking one of those holds the value given here.
 FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0, "svd_centre": False, "fine_depth": 0, "matcher": "softmax",
                                     "match_context": False, "test_time_views": "given", "triangulate_iters": 0,
                                     "triangulate_train": False, "refine_grid": 0},
                       LossConfig: {"matchability_weight": 0.0}}
 
 
+def _uses_matching_head(section: dict) -> bool:
+    """Whether a file's model had the matching head (model.points=match, regression=correspondence)."""
+    return (section.get("points", ModelConfig.points) == "match"
+            and section.get("regression", ModelConfig.regression) == "correspondence")
+
+
+# Fields this code removed (docs/decisions.md): key -> (accepts(value, section), what it accepts). A file
+# whose value is accepted holds the model this code builds: it loads with the key dropped; any other value
+# is a CheckpointError (its model is one this code cannot build).
+FIELDS_REMOVED = {
+    ModelConfig: {
+        # the matcher picked how the matching head matched; other heads had none
+        "matcher": (lambda v, s: v == "dual_softmax" or not _uses_matching_head(s), "dual_softmax"),
+        "sinkhorn_iters": (lambda v, s: True, "any value"),
+        "match_context": (lambda v, s: v is False, "false"),
+        "refine_grid": (lambda v, s: v == 0, "0"),
+        "refine_dim": (lambda v, s: True, "any value"),
+        "refine_window": (lambda v, s: True, "any value"),
+    },
+    LossConfig: {
+        "matchability_weight": (lambda v, s: v == 0, "0.0"),
+        "match_sigma": (lambda v, s: v == 0, "0.0"),
+    },
+}
+# Values of kept fields this code removed: key -> the removed values.
+VALUES_REMOVED = {ModelConfig: {"points": ("object",)}}
+SECTIONS = {ModelConfig: "model", LossConfig: "loss"}
+
+
 class CheckpointError(ValueError):
     """A model file that cannot be used, with the reason."""
 
 
+def _removed(path: Path, cls, key: str, value, absent: bool, accepted: str, what: str = "option") -> CheckpointError:
+    stored = "absent from the file, which makes it" if absent else "stored as"
+    return CheckpointError(
+        f"{path}: {SECTIONS[cls]}.{key} is {stored} {value!r}, but that {what} was removed from this code "
+        f"(docs/decisions.md), which builds only {SECTIONS[cls]}.{key}={accepted}; use the code version that wrote "
+        f"the file (models/sacpose.provenance.json beside it names the commit) or retrain")
+
+
 def _config(cls, section: dict | None, path: Path):
     fields = {f.name for f in dataclasses.fields(cls)}
-    section = dict(section or {})
+    stored = dict(section or {})
+    section = {**FIELDS_ADDED_LATER.get(cls, {}), **stored}
+    for key, (accepts, accepted) in FIELDS_REMOVED.get(cls, {}).items():
+        if key in section:
+            value = section.pop(key)
+            if not accepts(value, section):
+                raise _removed(path, cls, key, value, key not in stored, accepted)
+    for key, values in VALUES_REMOVED.get(cls, {}).items():
+        if section.get(key) in values:
+            kept = typing.get_args(typing.get_type_hints(cls)[key])  # the Literal's values
+            raise _removed(path, cls, key, section[key], False, " or ".join(map(str, kept)), "value")
     unknown = sorted(set(section) - fields)
     if unknown:
         raise CheckpointError(f"{path}: {cls.__name__} fields {', '.join(unknown)} are unknown to this code "
                               f"(written by a newer version?)")
-    section = {**FIELDS_ADDED_LATER.get(cls, {}), **section}
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in section.items()})
 
 

@@ -76,36 +76,20 @@ class ModelConfig:
     # mask loss's 8.8; at 0.05 it is 12.6 (docs/probes.md).
     svd_gradient_floor: float = _f(0.05, 1e-12, 1.0, "floor of the singular-value sums in the wSVD gradient")
     svd_centre: bool = _f(True, help="wSVD about the weighted centroids of the two point sets (Kabsch with a "
-                                      "translation), not about the origin (model.points=object|match)")
-    points: Literal["ray", "object", "match"] = _f(
+                                      "translation), not about the origin (model.points=match)")
+    points: Literal["ray", "match"] = _f(
         "match", help="3D keypoints of the correspondence head: ray = normalise([x, y, pseudo-depth]) (paper) | "
-                    "object = object-centred points regressed in each camera's axes (supervised by rendered depth) | "
-                    "match = x^R a soft match among the reference keypoints' own object-centred points")
+                    "match = x^R a soft match (row x column softmax, LoFTR) among the reference keypoints' own "
+                    "object-centred points")
     match_grid: int = _f(8, 0, 512, "cells per side of the correspondence grid on the conv stem's finer map; "
                                   "0 = the token grid (sacpose/fine_grid.py)")
     fine_depth: int = _f(2, 0, 8, "blocks of RoPE self-attention among the query cells and cross-attention to the "
                                   "reference cells, before matching (model.match_grid; LoFTR's fine level)")
-    refine_grid: int = _f(0, 0, 1024, "sub-cells per side of a sparse refinement on the stem's next finer map "
-                                      "(2 x model.match_grid): each query sub-cell matched only within a window around "
-                                      "its cell's best match, and the rotation solved on the sub-cells; 0 = off "
-                                      "(sacpose/refine.py)")
-    refine_dim: int = _f(64, 8, 2048, "feature width of the refinement's sub-cells (model.refine_grid)")
-    refine_window: int = _f(4, 2, 64, "reference sub-cells per side of a query sub-cell's window (even: the best "
-                                      "cell's 2 x 2 sub-cells and a ring; model.refine_grid)")
     cross_rope: bool = _f(True, help="RoPE on both sides of every cross-attention between the two images (interaction, "
                                      "correspondence, fine cells); False: those attend without positions")
     cell_position: bool = _f(True, help="a sinusoidal code of each cell's (u, v) in its feature (model.match_grid); "
                                         "False: cells match by appearance and context alone (the lift keeps its own code)")
     match_tau: float = _f(0.05, 1e-3, 10.0, "temperature of the cosine match logits (model.points=match)")
-    matcher: Literal["softmax", "dual_softmax", "sinkhorn"] = _f(
-        "dual_softmax", help="model.points=match: row softmax of the match logits, confidence from an MLP | "
-                        "dual_softmax: row softmax times column softmax (LoFTR), mutual matches weigh most | "
-                        "Sinkhorn with a dustbin (SuperGlue), confidence = the mass off the dustbin")
-    sinkhorn_iters: int = _f(10, 1, 100, "Sinkhorn iterations (model.matcher=sinkhorn)")
-    match_context: bool = _f(
-        False, help="model.points=match: match against the reference cells as refined by the correspondence module "
-                    "with the query as their reference (LoFTR: both sides see the other), not their own features; "
-                    "inference then runs the correspondence module in both directions")
     pe_freqs: int = _f(6, 0, 16, "sinusoidal frequencies of PE(x^Q) fed to the reference-point MLP")
     test_time_views: Literal["given", "swap", "mirror_swap"] = _f(
         "mirror_swap", help="inference: the pair as given | also the reference as query, inverted (one pass in both "
@@ -135,17 +119,6 @@ class ModelConfig:
                 raise ValueError(f"model.match_grid={self.match_grid} needs model.patch_embed=conv, model.points=match "
                                  f"and a stem stage of that size: one of {sorted(stages)} at image_size "
                                  f"{self.image_size}, patch_size {self.patch_size}")
-        if self.refine_grid:
-            if (not self.match_grid or self.refine_grid != 2 * self.match_grid or self.refine_grid not in stages
-                    or self.matcher == "sinkhorn"):
-                raise ValueError(f"model.refine_grid={self.refine_grid} needs model.match_grid > 0 at half its size "
-                                 f"(got {self.match_grid}), a stem stage of that size (one of {sorted(stages)}) and "
-                                 f"model.matcher softmax or dual_softmax (got {self.matcher})")
-            if self.refine_window % 2 or self.refine_window > self.refine_grid:
-                raise ValueError(f"model.refine_window={self.refine_window} must be even and at most "
-                                 f"model.refine_grid={self.refine_grid}")
-        if self.match_context and self.points != "match":
-            raise ValueError("model.match_context needs model.points=match")
         for key in ("num_heads", "interaction_heads", "keypoint_heads", "correspondence_heads"):
             heads = getattr(self, key)
             if self.embed_dim % heads or (self.embed_dim // heads) % 4:
@@ -154,14 +127,13 @@ class ModelConfig:
 
     @property
     def stem_sizes(self) -> set[int]:
-        """Sides of the conv stem's maps (stride 2 to patch_size / 2): where match and refine cells can live."""
+        """Sides of the conv stem's maps (stride 2 to patch_size / 2): where match cells can live."""
         return {self.image_size >> k for k in range(1, self.patch_size.bit_length() - 1)}
 
     @property
     def points_grid(self) -> int:
-        """Cells per side of the grid the pose head's points live on (and L_geo's targets; with
-        model.refine_grid the sub-cells, pooled to the cells for the coarse level's losses)."""
-        return self.refine_grid or self.match_grid or self.grid_size
+        """Cells per side of the grid the pose head's points live on (and L_geo's targets)."""
+        return self.match_grid or self.grid_size
 
     @property
     def grid_size(self) -> int:
@@ -187,14 +159,9 @@ class LossConfig:
     vgg_weights: Optional[str] = _f(
         None, help="local VGG19 state dict (torchvision key names); None = no perceptual term")
     geometry_weight: float = _f(
-        10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=object|match); 0 = off")
+        10.0, 0.0, 1e3, "weight of L_geo: x^Q and x^R against the rendered surface points (model.points=match); 0 = off")
     match_weight: float = _f(10.0, 0.0, 1e3, "weight of L_match: match logits against the rendered correspondences (model.points=match)")
     match_radius: float = _f(0.15, 1e-3, 2.0, "world units within which a moved query surface point matches a reference keypoint")
-    match_sigma: float = _f(0.0, 0.0, 2.0, "> 0: L_match's target for a matched query keypoint is a Gaussian (this sigma, world "
-                                            "units) over the reference keypoints' distances, not the nearest one alone")
-    matchability_weight: float = _f(
-        0.0, 0.0, 1e3, "model.points=match: > 0 trains the confidence by BCE towards the probability its soft match "
-                       "gives the true reference cell (0 where none is true) instead of by alpha log c")
     both_directions: bool = _f(True, help="training: each image of a pair acts as query (the loss over both directions); "
                                           "false: the query image only, about 0.7x a step on 2 CPU cores")
 
@@ -249,10 +216,6 @@ class TrainConfig:
         "min": 0.0, "max": 1.0, "help": "per image: the object's RGB scaled by brightness x per-channel gains"})
     augment_colour_strength: float = field(default=0.3, metadata={
         "min": 0.0, "max": 0.9, "help": "brightness and each channel gain drawn from U[1 - s, 1 + s]"})
-    augment_mirror_p: float = field(default=0.0, metadata={
-        "min": 0.0, "max": 1.0, "help": "per pair: both inputs mirrored left-right, dR -> F dR F (a mirrored object)"})
-    ema_decay: float = field(default=0.0, metadata={
-        "min": 0.0, "max": 0.99999, "help": "exponential moving average of the weights, saved and scored instead; 0 = off"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
     # auto: torch.compile the training step when the run has COMPILE_MIN_STEPS or more steps

@@ -78,12 +78,6 @@ def mirror_rotation(R: torch.Tensor) -> torch.Tensor:
     return R * signs
 
 
-def mirror_points(x: torch.Tensor) -> torch.Tensor:
-    """Points of the scene mirrored left-right: x (OpenCV: right) negated. (..., 3) -> (..., 3)."""
-    _check_tail(x, (3,), "mirror_points", "x")
-    return x * torch.tensor([-1.0, 1.0, 1.0], dtype=x.dtype, device=x.device)
-
-
 def skew(v: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrix: skew(v) @ w = v x w."""
     _check_tail(v, (3,), "skew", "v")
@@ -276,6 +270,6 @@ def chordal_mean(rotations: torch.Tensor, weights: Optional[torch.Tensor] = None
 
 __all__ = [
     "angular_error_deg", "chordal_mean", "axis_angle_to_matrix", "matrix_to_axis_angle", "matrix_to_quaternion",
-    "matrix_to_rotation_6d", "mirror_points", "mirror_rotation", "quaternion_to_matrix", "random_rotations", "rot_z",
+    "matrix_to_rotation_6d", "mirror_rotation", "quaternion_to_matrix", "random_rotations", "rot_z",
     "rotation_6d_to_matrix", "skew", "triangulate_depths", "weighted_svd_rotation",
 ]

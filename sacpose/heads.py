@@ -6,11 +6,9 @@ correspondence (paper, ``model.points=ray``):
     OpenCV camera axes (x right, y down, z forward), so x^Q lives in query-camera coordinates
     and the ground truth reference-frame point is dR_gt @ x^Q with dR_gt = R_ref @ R_query^T;
   reference-frame point and confidence: [x^R, logit c] = MLP_ref([f, PE(x^Q)]), c = sigmoid;
-  dR = wSVD(x^Q -> x^R, weights c).
-  ``model.points=object``: x^Q = MLP_q(f) is regressed directly as the keypoint's surface point about
-  the object's centre in query-camera axes (supervised by the rendered depth, L_geo), so the points
-  spread in 3D instead of lying in a narrow cone of rays, and wSVD about the origin is the exact
-  model of two cameras turning about the object.
+  dR = wSVD(x^Q -> x^R, weights c) about the origin.
+``model.points=match`` (the CPU default, :class:`MatchingHead`): x^R a soft match among the reference
+  keypoints' own monocular points.
 dense (ablation 'Dense Reg.'): every keypoint regresses a 6D rotation; dR = GS(mean of the 6D).
 global (ablation 'Global Reg.'): one 6D rotation from the mean-pooled keypoint features.
 Every head maps (refined query features (D, K, C), their uv (D, K, 2), and each image's own
@@ -31,7 +29,6 @@ from .config import ModelConfig
 from .correspondence import positional_encoding
 from .interaction import swap_pair
 from .geometry import rotation_6d_to_matrix, triangulate_depths, weighted_svd_rotation
-from .matching import log_optimal_transport
 
 DEPTH_CENTER, DEPTH_HALF_RANGE = 3.0, 1.0  # pseudo-depth in (2, 4)
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
@@ -56,25 +53,17 @@ class CorrespondenceHead(nn.Module):
         super().__init__()
         C = cfg.embed_dim
         self.pe_freqs, self.confidence = cfg.pe_freqs, cfg.confidence
-        self.svd_floor, self.svd_centre = cfg.svd_gradient_floor, cfg.svd_centre and cfg.points == "object"
-        self.object_points = cfg.points == "object"
-        if self.object_points:
-            self.query_point = Mlp(C, C, 3)  # x^Q regressed: object-centred, query-camera axes
-        else:
-            self.depth = Mlp(C, C, 1)  # MLP_depth
+        self.svd_floor = cfg.svd_gradient_floor  # rays share the camera centre: wSVD about the origin
+        self.depth = Mlp(C, C, 1)  # MLP_depth
         self.ref = Mlp(C + 3 + 6 * cfg.pe_freqs, C, 4 if cfg.confidence else 3)  # MLP_ref
 
     def forward(self, feats: torch.Tensor, uv: torch.Tensor, *unused) -> dict[str, torch.Tensor]:
-        if self.object_points:
-            x_q = self.query_point(feats)  # (B, K, 3) query frame, about the object's centre
-            depth = x_q[..., 2]
-        else:
-            depth = DEPTH_CENTER + DEPTH_HALF_RANGE * torch.tanh(self.depth(feats)[..., 0])  # (B, K)
-            x_q = lift_to_query_frame(uv, depth)  # (B, K, 3) query frame
+        depth = DEPTH_CENTER + DEPTH_HALF_RANGE * torch.tanh(self.depth(feats)[..., 0])  # (B, K)
+        x_q = lift_to_query_frame(uv, depth)  # (B, K, 3) query frame
         out = self.ref(torch.cat([feats, positional_encoding(x_q, self.pe_freqs)], dim=-1))  # (B, K, 3|4)
         x_r = out[..., :3]  # (B, K, 3) reference frame
         conf = torch.sigmoid(out[..., 3]) if self.confidence else torch.ones_like(depth)  # (B, K)
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (B, 3, 3): x_r ~ dR @ x_q
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor)  # (B, 3, 3): x_r ~ dR @ x_q
         return {"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": depth}
 
 
@@ -103,10 +92,14 @@ class MatchingHead(nn.Module):
     Every keypoint gets a monocular surface point X = MLP_mono([f, PE(2uv - 1)]) about the
     object's centre in its own camera's axes (supervised by the rendered depth). A query keypoint
     matches the reference keypoints by scaled cosine similarity of projections of its refined
-    feature f^ and their features; x^Q = its own X, x^R = sum_j softmax_j(s_ij / tau) X_ref_j, and
-    dR = wSVD(x^Q -> x^R, c). The match logits are supervised directly (L_match, from the
-    rendered surface points), so what is learned is local matching plus monocular shape, both of
-    which transfer across categories better than a rotation regressed from pooled features.
+    feature f^ and their features, s_ij / tau; the match probability is the dual softmax
+    P_ij = softmax_j(s_ij / tau) softmax_i(s_ij / tau) (LoFTR, sec. 3.3: a query keypoint that others
+    out-score for its best reference keypoint keeps little mass); x^Q = its own X, x^R = sum_j P_ij X_ref_j
+    with P's rows renormalised, c = sigmoid(MLP_conf([f^, max_j P_ij])), and dR = wSVD(x^Q -> x^R, c),
+    then re-solved on triangulated depths (``model.triangulate_iters``). The match probabilities are
+    supervised directly (L_match, from the rendered surface points), so what is learned is local
+    matching plus monocular shape, both of which transfer across categories better than a rotation
+    regressed from pooled features.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -118,59 +111,46 @@ class MatchingHead(nn.Module):
         self.triangulate_train = cfg.triangulate_train
         self.mono = Mlp(C + 2 + 4 * cfg.pe_freqs, C, 3)  # MLP_mono
         self.to_query, self.to_key = nn.Linear(C, C), nn.Linear(C, C)
-        self.sinkhorn_iters = cfg.sinkhorn_iters if cfg.matcher == "sinkhorn" else 0
-        self.dual_softmax = cfg.matcher == "dual_softmax"
-        if self.sinkhorn_iters:  # confidence = the assignment's mass off the dustbin
-            self.dustbin = nn.Parameter(torch.tensor(1.0))
-        else:
-            self.conf = Mlp(C + 1, C, 1)
+        self.conf = Mlp(C + 1, C, 1)  # MLP_conf
 
     def monocular_points(self, feats: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         """(B, K, C), (B, K, 2) -> (B, K, 3) each keypoint's surface point about the object's centre."""
         return self.mono(torch.cat([feats, positional_encoding(2.0 * uv - 1.0, self.pe_freqs)], dim=-1))
 
     def forward(self, feats: torch.Tensor, uv: torch.Tensor, image_feats: torch.Tensor,
-                image_uv: torch.Tensor, ref_feats: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """ref_feats (D, K', C): the reference keypoints' features to match (default: their own)."""
+                image_uv: torch.Tensor) -> dict[str, torch.Tensor]:
+        """feats (D, K, C) the query keypoints as refined, image_feats (2B, K', C) / image_uv (2B, K', 2)
+        each image's own keypoints (the reference's are matched against their own features)."""
         D = feats.shape[0]
         x_own = self.monocular_points(image_feats, image_uv)  # (2B, K, 3) once per image
         x_q, x_ref = x_own[:D], swap_pair(x_own)[:D]  # (D, K, 3), (D, K', 3)
-        f_ref = swap_pair(image_feats)[:D] if ref_feats is None else ref_feats  # (D, K', C)
-        q = F.normalize(self.to_query(feats), dim=-1)  # (B, K, C)
-        k = F.normalize(self.to_key(f_ref), dim=-1)  # (B, K', C)
-        logits = (q @ k.mT) / self.tau  # (B, K, K')
-        out = {"match_logits": logits}
-        if self.sinkhorn_iters:
-            log_assign = log_optimal_transport(logits, self.dustbin, self.sinkhorn_iters)  # (B, K+1, K'+1)
-            assign = log_assign[:, :-1, :-1].exp()  # (B, K, K') real-to-real mass, rows sum <= 1
-            matchable = assign.sum(dim=-1)  # (B, K)
-            x_r = (assign @ x_ref) / matchable[..., None].clamp_min(1e-6)  # (B, K, 3)
-            conf = matchable if self.confidence else torch.ones_like(matchable)
-            out["match_log_assign"] = log_assign
-        else:
-            if self.dual_softmax:  # P = row softmax x column softmax: a query cell that many others
-                # out-score for its best reference cell keeps little mass (LoFTR, sec. 3.3)
-                log_match = torch.log_softmax(logits, dim=-1) + torch.log_softmax(logits, dim=-2)  # (B, K, K')
-                out["match_log_prob"] = log_match
-                dual = log_match.exp()
-                match = dual / dual.sum(dim=-1, keepdim=True).clamp_min(1e-12)  # rows renormalised for x^R
-                peak = dual.max(dim=-1).values[..., None]  # (B, K, 1) how mutual the best match is
-            else:
-                match = torch.softmax(logits, dim=-1)
-                peak = match.max(dim=-1).values[..., None]  # (B, K, 1) how decided the match is
-            x_r = match @ x_ref  # (B, K, 3)
-            conf = torch.ones_like(x_q[..., 0])
-            if self.confidence:
-                out["confidence_logits"] = self.conf(torch.cat([feats, peak], dim=-1))[..., 0]  # (B, K)
-                conf = torch.sigmoid(out["confidence_logits"])
-        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (B, 3, 3)
-        if self.triangulate_iters and (self.triangulate_train or not self.training):  # the depths the pose implies, then the pose again
-            for _ in range(self.triangulate_iters):
-                src, dst = triangulate_depths(x_q, x_r, conf, dR, self.triangulate_prior)  # (B, K, 3) each
-                dR = weighted_svd_rotation(src, dst, conf, eps=self.svd_floor, centre=self.svd_centre)
+        q = F.normalize(self.to_query(feats), dim=-1)  # (D, K, C)
+        k = F.normalize(self.to_key(swap_pair(image_feats)[:D]), dim=-1)  # (D, K', C)
+        logits = (q @ k.mT) / self.tau  # (D, K, K')
+        log_match = torch.log_softmax(logits, dim=-1) + torch.log_softmax(logits, dim=-2)  # (D, K, K') dual softmax
+        out = {"match_logits": logits, "match_log_prob": log_match}
+        dual = log_match.exp()
+        match = dual / dual.sum(dim=-1, keepdim=True).clamp_min(1e-12)  # rows renormalised for x^R
+        peak = dual.max(dim=-1).values[..., None]  # (D, K, 1) how mutual the best match is
+        x_r = match @ x_ref  # (D, K, 3)
+        conf = (torch.sigmoid(self.conf(torch.cat([feats, peak], dim=-1))[..., 0]) if self.confidence
+                else torch.ones_like(x_q[..., 0]))  # (D, K)
+        dR = weighted_svd_rotation(x_q, x_r, conf, eps=self.svd_floor, centre=self.svd_centre)  # (D, 3, 3)
+        if self.triangulate_iters and (self.triangulate_train or not self.training):
+            dR = self.triangulated_rotation(x_q, x_r, conf, dR)  # (D, 3, 3)
         out.update({"dR": dR, "points_query": x_q, "points_ref": x_r, "confidence": conf, "depth": x_q[..., 2],
                     "points_ref_own": x_ref})
         return out
+
+    def triangulated_rotation(self, x_q: torch.Tensor, x_r: torch.Tensor, conf: torch.Tensor,
+                              dR: torch.Tensor) -> torch.Tensor:
+        """The CPU default's two-view refinement (``model.triangulate_iters``): the depths (z) of both
+        sides' points re-estimated from dR by triangulation, then dR solved again, so many times.
+        x_q, x_r (D, K, 3), conf (D, K), dR (D, 3, 3) -> dR (D, 3, 3)."""
+        for _ in range(self.triangulate_iters):
+            src, dst = triangulate_depths(x_q, x_r, conf, dR, self.triangulate_prior)  # (D, K, 3) each
+            dR = weighted_svd_rotation(src, dst, conf, eps=self.svd_floor, centre=self.svd_centre)
+        return dR
 
 
 def build_pose_head(cfg: ModelConfig) -> nn.Module:

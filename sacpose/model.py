@@ -3,8 +3,11 @@
     images -> ViT backbone -> feature interaction -> mask head (F' = F (.) M)
            -> keypoint extraction -> [reconstruction decoder]
            -> correspondence estimation (query keypoints attend to reference keypoints)
-           -> [cells of the conv stem's finer map carry the keypoint features: model.match_grid]
+           -> [match_cells: cells of the conv stem's finer map carry the keypoint features and attend
+               to the reference cells: model.match_grid, model.fine_depth]
            -> heads (x^Q, x^R, c) -> wSVD -> dR (maps query-camera to reference-camera coordinates)
+              [points=match: x^R a dual-softmax match; dR re-solved on triangulated depths:
+               model.triangulate_iters]
 
 Batch layout: both images of a pair go through the shared network stacked on the batch axis,
 query images first. Outputs on image-side tensors are (2B, ...) = [query images; reference
@@ -24,12 +27,11 @@ from .correspondence import CorrespondenceEstimator
 from .confidence import Calibration, answer_spread_deg
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
-from .refine import SubCellRefinement
 from .geometry import chordal_mean, mirror_rotation
 from .heads import build_pose_head
 from .interaction import FeatureInteraction, swap_pair
 from .keypoints import build_keypoint_extractor
-from .losses import pool_surface_points, total_loss
+from .losses import total_loss
 from .mask_head import MaskHead
 from .perceptual import build_perceptual
 from .preprocess import image_to_float, mask_to_float
@@ -45,7 +47,7 @@ class SACPose(nn.Module):
         self.calibration: Calibration | None = None  # spread of the answers -> P(error < 30 deg); set after training
         if loss.geometry_weight > 0 and (cfg.points == "ray" or cfg.regression != "correspondence"
                                          or cfg.keypoints == "random"):
-            raise ValueError("loss.geometry_weight > 0 needs model.points=object or match, model.regression=correspondence "
+            raise ValueError("loss.geometry_weight > 0 needs model.points=match, model.regression=correspondence "
                              f"and learned or dense keypoints (got points={cfg.points}, regression={cfg.regression}, "
                              f"keypoints={cfg.keypoints})")
         self.backbone = ViTBackbone(cfg)
@@ -56,7 +58,6 @@ class SACPose(nn.Module):
         self.decoder = ReconstructionDecoder(cfg) if loss.rec_weight > 0 else None
         self.correspondence = CorrespondenceEstimator(cfg)
         self.fine = FineGrid(cfg, self.backbone.stem_width(cfg.match_grid)) if cfg.match_grid else None
-        self.subcells = SubCellRefinement(cfg, self.backbone.stem_width(cfg.refine_grid)) if cfg.refine_grid else None
         self.pose_head = build_pose_head(cfg)
         self.perceptual = build_perceptual(loss)  # None unless loss.vgg_weights is set
         grid_uv = positions_to_uv(self.backbone.pos, cfg.grid_size, cfg.grid_size)
@@ -72,46 +73,50 @@ class SACPose(nn.Module):
 
         mask_logits (2B, 1, S, S); keypoints (2B, K, 2) as (u, v) in [0, 1]; heatmap (2B, K, N)
         (learned keypoints); recon (2B, 3, S, S) if reconstruct and loss.rec_weight > 0; dR (D, 3, 3); for
-        regression=correspondence also points_query, points_ref (D, K, 3), confidence (D, K),
-        depth (D, K); D = 2B if symmetric else B.
+        regression=correspondence also points_query, points_ref (D, P, 3), confidence (D, P), depth (D, P)
+        with P = K, or match_grid^2 cells; D = 2B if symmetric else B.
         """
-        B = query_img.shape[0]
-        query_img, ref_img = image_to_float(query_img), image_to_float(ref_img)
-        pos = self.backbone.pos
-        keep = tuple(side for side in (self.cfg.match_grid, self.cfg.refine_grid) if side)
-        x, stem_maps = self.backbone(torch.cat([query_img, ref_img], dim=0), keep)  # (2B, N, C), {side: map}
-        x = self.interaction(x, pos)  # (2B, N, C)
+        B = query_img.shape[0]  # directions solved: D = 2B when symmetric, else B (the query image as query)
+        images = torch.cat([image_to_float(query_img), image_to_float(ref_img)], dim=0)  # (2B, 3, S, S)
+        pos = self.backbone.pos  # (N, 2) token grid positions
+        x, stem_map = self.backbone(images, self.cfg.match_grid)  # (2B, N, C), (2B, Cs, g, g) or None
+        x = self.interaction(x, pos)  # (2B, N, C) feature interaction
         mask_logits, patch_mask = self.mask_head(x, pos)  # (2B, 1, S, S), (2B, N, 1)
-        x = x * patch_mask  # F' = F^(L) (.) M, each image with its own mask
+        x = x * patch_mask  # F' = F (.) M, each image with its own mask
         kp = self.keypoints(x, self.grid_uv, patch_mask[..., 0])  # uv (2B, K, 2), features (2B, K, C)
         out = {"mask_logits": mask_logits, "keypoints": kp.uv}
         if kp.heatmap is not None:
-            out["heatmap"] = kp.heatmap
+            out["heatmap"] = kp.heatmap  # (2B, K, N)
         if reconstruct and self.decoder is not None:
             out["recon"] = self.decoder(kp.uv, kp.features, self.grid_uv)  # (2B, 3, S, S)
-        D = 2 * B if symmetric else B  # directions solved; inference: only the query image acts as query
-        both = symmetric or self.cfg.match_context  # match_context needs the reference refined by the query too
-        f_q, uv_q, f_r, uv_r = kp.features, kp.uv, swap_pair(kp.features), swap_pair(kp.uv)
-        if not both:
-            f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]
-        f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (2B or B, K, C)
-        image_feats, image_uv = kp.features, kp.uv  # (2B, K, C), (2B, K, 2) per image
-        if self.fine is not None:  # match, lift and solve on the finer cells (model.match_grid)
-            stem_map = stem_maps[self.cfg.match_grid] * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g)
-            local = self.fine.local(stem_map)  # (2B, M, H) each cell's own share, for both calls
-            image_feats = self.fine(local, kp.features)  # (2B, M, C)
-            image_uv = self.fine.uv.expand(2 * B, -1, -1)  # (2B, M, 2)
-            f_hat, uv_q = self.fine(local[:len(f_hat)], f_hat), image_uv  # (2B or B, M, C): cells with what they found
-            f_hat = self.fine.refine(f_hat, swap_pair(image_feats)[:len(f_hat)])  # model.fine_depth
-        ref_feats = swap_pair(f_hat)[:D] if self.cfg.match_context else None  # (D, M, C)
-        out.update(self.pose_head(f_hat[:D], uv_q[:D], image_feats, image_uv, ref_feats))  # dR (D, 3, 3), points, conf
-        if self.subcells is not None:  # match again on the sub-cells around each cell's match (model.refine_grid)
-            sub_mask = cell_mask(mask_logits, self.cfg.refine_grid)  # (2B, 1, g', g')
-            local = self.subcells.local(stem_maps[self.cfg.refine_grid] * sub_mask)  # (2B, M', R)
-            scores = out.get("match_log_prob", out["match_logits"])  # (D, M, M)
-            out["dR_cells"] = out["dR"]
-            out.update(self.subcells(local, f_hat[:D], image_feats, scores, out["confidence"], sub_mask.flatten(1)[:D]))
+        # direction d: image d's keypoints (the query) attend to its partner's (the reference)
+        f_q, uv_q, f_r, uv_r = kp.features, kp.uv, swap_pair(kp.features), swap_pair(kp.uv)  # (2B, K, C | 2)
+        if not symmetric:  # (not sliced when symmetric: a no-op slice would reorder the gradient sums)
+            f_q, uv_q, f_r, uv_r = f_q[:B], uv_q[:B], f_r[:B], uv_r[:B]  # (B, K, C | 2)
+        f_hat = self.correspondence(f_q, uv_q, f_r, uv_r)  # (D, K, C)
+        head_in = (f_hat, uv_q, kp.features, kp.uv)  # the query as refined, its uv; each image's own, uv
+        if self.fine is not None:  # the same on the conv stem's finer cells (model.match_grid)
+            head_in = self.match_cells(f_hat, kp.features, stem_map, mask_logits)
+        out.update(self.pose_head(*head_in))  # heads (x^Q, x^R, c) -> wSVD -> dR (D, 3, 3), points, confidence
         return out
+
+    def match_cells(self, f_hat: torch.Tensor, tokens: torch.Tensor, stem_map: torch.Tensor,
+                    mask_logits: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The CPU default's finer correspondences (``model.match_grid``, sacpose/fine_grid.py): the pose
+        head matches, lifts and solves over the cells of the conv stem's finer map instead of the tokens.
+
+        f_hat (D, N, C) the refined query tokens; tokens (2B, N, C) each image's own (dense keypoints);
+        stem_map (2B, Cs, g, g); mask_logits (2B, 1, S, S) -> the query cells as refined (D, M, C), their
+        uv (D, M, 2), each image's own cells (2B, M, C) and their uv (2B, M, 2); M = g^2.
+        """
+        D = f_hat.shape[0]
+        stem_map = stem_map * cell_mask(mask_logits, self.cfg.match_grid)  # (2B, Cs, g, g) the object's cells
+        local = self.fine.local(stem_map)  # (2B, M, H) each cell's own share of the cell MLP
+        cells = self.fine(local, tokens)  # (2B, M, C) each image's cells with their token's context
+        uv = self.fine.uv.expand(len(cells), -1, -1)  # (2B, M, 2)
+        query = self.fine(local[:D], f_hat)  # (D, M, C) the query cells with what the correspondence found
+        query = self.fine.refine(query, swap_pair(cells)[:D])  # (D, M, C) attend to the reference cells (fine_depth)
+        return query, uv[:D], cells, uv
 
     @torch.no_grad()
     def estimate(self, query_img: torch.Tensor, ref_img: torch.Tensor, views: str | None = None
@@ -162,14 +167,11 @@ class SACPose(nn.Module):
         out = self(images[:B], images[B:], symmetric=self.loss_cfg.both_directions)
         masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
-        surface = sub_surface = None
+        surface = None
         if "query_points" in batch:
             surface = (torch.cat([batch["query_points"], batch["ref_points"]], dim=0).to(images),
                        torch.cat([batch["query_points_weight"], batch["ref_points_weight"]], dim=0).to(images))
-            if self.subcells is not None:  # the loader's points are the sub-cells'; the cells' are their pools
-                sub_surface = surface
-                surface = pool_surface_points(*surface, self.cfg.refine_grid, self.cfg.refine_grid // self.cfg.match_grid)
-        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual, surface, sub_surface)
+        return total_loss(out, images, masks, dR_gt, self.loss_cfg, self.perceptual, surface)
 
     @property
     def needs_surface_points(self) -> bool:

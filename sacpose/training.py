@@ -21,7 +21,6 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from .config import TrainConfig
@@ -131,13 +130,6 @@ def make_schedule(optimizer, cfg: TrainConfig, steps_per_epoch: int) -> torch.op
 
 # --- checkpoints ---------------------------------------------------------------------------
 
-def make_ema(model: torch.nn.Module, decay: float) -> AveragedModel | None:
-    """An exponential moving average of ``model``'s weights (and buffers), or None for ``decay`` 0."""
-    if decay <= 0:
-        return None
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
-
-
 def save_checkpoint(path: Path, **state) -> None:
     """Atomic save: a kill mid-write leaves the previous checkpoint intact."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -213,10 +205,9 @@ def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict) -> Non
 
 def optimisation_step(net: torch.nn.Module, batch: dict, step: int, optimizer: torch.optim.Optimizer,
                       schedule: torch.optim.lr_scheduler.LRScheduler, cfg: TrainConfig,
-                      ema: AveragedModel | None = None, compiled: torch.nn.Module | None = None,
-                      autocast=None) -> dict[str, torch.Tensor]:
+                      compiled: torch.nn.Module | None = None, autocast=None) -> dict[str, torch.Tensor]:
     """One update of ``net`` (a :class:`LossModule`, maybe DDP-wrapped) on ``batch``: forward, NaN guard,
-    backward, clip (``cfg.grad_clip``; 0 = off), optimiser, schedule and weight average. Returns the losses.
+    backward, clip (``cfg.grad_clip``; 0 = off), optimiser and schedule. Returns the losses.
 
     ``train`` and ``scripts/probe.py`` both step through here, so a probe trains as the stage does.
     ``compiled`` runs only full batches: its shapes are static, and a partial batch would compile again.
@@ -231,15 +222,7 @@ def optimisation_step(net: torch.nn.Module, batch: dict, step: int, optimizer: t
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
     optimizer.step()
     schedule.step()
-    if ema is not None:
-        ema.update_parameters(_unwrap(net))
     return losses
-
-
-def _unwrap(net: torch.nn.Module) -> torch.nn.Module:
-    """The model inside a LossModule, itself maybe inside DistributedDataParallel."""
-    net = net.module if isinstance(net, torch.nn.parallel.DistributedDataParallel) else net
-    return net.model
 
 
 @torch.no_grad()
@@ -292,13 +275,9 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     steps_per_epoch = equal_steps(len(train_loader), world, device)
     schedule = make_schedule(optimizer, cfg, steps_per_epoch)
     start_epoch, step = 0, 0
-    ema = make_ema(model, cfg.ema_decay)
-    scored = model if ema is None else ema.module  # what is scored per epoch and returned
     state = load_checkpoint(checkpoint, fingerprint)
     if state is not None:
         model.load_state_dict(state["model"])
-        if ema is not None:
-            ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         start_epoch, step = state["epoch"] + 1, state["step"]
@@ -317,7 +296,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
         seen, tick = 0, time.perf_counter()
         for batch, _ in zip(train_loader, range(steps_per_epoch)):
             batch = to_device(batch, device)
-            losses = optimisation_step(net, batch, step, optimizer, schedule, cfg, ema, compiled, autocast)
+            losses = optimisation_step(net, batch, step, optimizer, schedule, cfg, compiled, autocast)
             step += 1
             seen += len(batch["dR"])
             bar.update(1)
@@ -336,7 +315,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             if loader is None or rank != 0:
                 continue
             # the pair as given: the curve tracks learning; evaluate scores the model's test-time views
-            scores = summarise_errors(rotation_errors(scored, loader, device, views="given")["error_deg"])
+            scores = summarise_errors(rotation_errors(model, loader, device, views="given")["error_deg"])
             if live is not None:
                 for key in ("mae_deg", "acc15", "acc30"):
                     if scores[key] is not None:
@@ -348,7 +327,7 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
             finished = epoch == cfg.epochs - 1 or bool(cfg.max_steps and step >= cfg.max_steps)
             save_checkpoint(checkpoint, model=model.state_dict(), optimizer=optimizer.state_dict(),
                             schedule=schedule.state_dict(), epoch=epoch, step=step, fingerprint=fingerprint,
-                            finished=finished, **({} if ema is None else {"ema": ema.state_dict()}))
+                            finished=finished)
         if on_epoch is not None and rank == 0:
             on_epoch(epoch, summary)
         if world > 1:
@@ -356,6 +335,4 @@ def train(model: torch.nn.Module, train_loader, cfg: TrainConfig, checkpoint: Pa
     bar.close()
     if world > 1:
         check_replicas_identical(model)  # cheap, and a silent desync would waste a whole run
-    if ema is not None:
-        model.load_state_dict(scored.state_dict())  # the averaged weights are the trained model
     return model

@@ -62,3 +62,20 @@ def test_tuning_on_a_held_out_object_is_refused(setup):
     with pytest.raises(RealDataError, match=r"objects \[3\] are also evaluate.linemod.objects"):
         finetune(params, str(base / "lm"), ("2", "3"), base / "init.pt", base / "bad.pt")
     assert not (base / "bad.pt").exists()
+
+
+def test_finetuning_fits_the_pairs_it_tunes_on(setup):
+    """Not just different weights: scored on the very pairs it was tuned on (the same seeded draw),
+    the tuned model errs far less than the model it started from."""
+    base, _ = setup
+    linemod = {"root": str(base / "lm"), "objects": ["1", "2"], "pairs_per_object": 4}
+    params = parse_params({"train": {"epochs": 40, "batch_size": 4, "device": "cpu", "warmup_steps": 1, "lr": 3e-3,
+                                     "augment_inplane_p": 0.0, "augment_background_p": 0.0,
+                                     "augment_residual_turn_p": 0.0},
+                           "evaluate": {"linemod": {**linemod, "objects": ["3"]}}})
+    out = finetune(params, str(base / "lm"), ("1", "2"), base / "init.pt", base / "fitted.pt")
+    scoring = parse_params({"evaluate": {"linemod": linemod}})
+    section = real_sections({"init": load_model(base / "init.pt")[0], "tuned": load_model(out)[0]}, scoring,
+                            torch.device("cpu"))["linemod"][0]
+    before, after = section["init"]["mae_deg"], section["tuned"]["mae_deg"]
+    assert after < 0.5 * before, (before, after)

@@ -284,7 +284,7 @@ def test_mirror_rotation_is_the_rotation_of_the_mirrored_scene():
     M = G.mirror_rotation(R)
     F = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
     assert torch.allclose(M, F @ R @ F, atol=1e-12)
-    assert torch.allclose(G.mirror_points(x @ R.mT), G.mirror_points(x) @ M.mT, atol=1e-12)
+    assert torch.allclose((x @ R.mT) @ F, (x @ F) @ M.mT, atol=1e-12)  # x @ F: the points mirrored (x negated)
     assert torch.allclose(torch.linalg.det(M), torch.ones(64, dtype=torch.float64), atol=1e-10)
     assert torch.allclose(G.angular_error_deg(torch.eye(3, dtype=torch.float64).expand_as(M), M),
                           G.angular_error_deg(torch.eye(3, dtype=torch.float64).expand_as(R), R), atol=1e-6)

@@ -129,35 +129,6 @@ def test_colour_augmentation_scales_the_object_colours_and_nothing_else(packed):
     assert np.std(np.asarray(gains)) > 0.05
 
 
-def test_mirror_flips_both_inputs_and_mirrors_the_label(packed):
-    """train.augment_mirror_p: a mirrored pair is the plain one flipped left-right and its dR is
-    F dR F (a rotation by the same angle); every other draw stays as it was."""
-    options = dict(seed=7, canonical=True, residual_turn_p=0.3)
-    plain = PairDataset(packed["shards"] / "train", S, **options)
-    mirrored = PairDataset(packed["shards"] / "train", S, mirror_p=1.0, **options)
-    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
-    for index in range(6):
-        a, b = plain[(0, index)], mirrored[(0, index)]
-        for key in ("query", "ref", "query_mask", "ref_mask"):
-            assert torch.equal(b[key], torch.flip(a[key], dims=(-1,))), key
-        assert torch.allclose(b["dR"], F @ a["dR"] @ F)
-        assert not torch.allclose(b["dR"], a["dR"], atol=1e-3)
-        assert torch.allclose(torch.linalg.det(b["dR"]), torch.tensor(1.0), atol=1e-5)
-        assert torch.allclose(b["dR"].trace(), a["dR"].trace(), atol=1e-5)  # the same angle
-    assert plain.mirrored(0, 0) is False
-
-
-def test_mirror_is_drawn_per_pair_and_epoch_on_training_pairs_only(packed):
-    half = PairDataset(packed["shards"] / "train", S, seed=3, mirror_p=0.5)
-    draws = [[half.mirrored(i, epoch) for i in range(len(half))] for epoch in (0, 1)]
-    assert 0.2 < np.mean(draws[0]) < 0.8 and draws[0] != draws[1]
-    assert draws[0] == [half.mirrored(i, 0) for i in range(len(half))]  # reproducible
-    plain = PairDataset(packed["shards"] / "train", S, seed=3)
-    assert plain.perturbations(0, 0) == half.perturbations(0, 0)  # no other draw moved
-    evaluation = PairDataset(packed["shards"] / "test", S, mirror_p=1.0)
-    assert not any(evaluation.mirrored(i) for i in range(len(evaluation)))
-
-
 def test_eval_samples_do_not_change_between_epochs(packed):
     dataset = PairDataset(packed["shards"] / "val", S)
     first = dataset[(0, 2)]

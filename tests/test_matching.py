@@ -1,53 +1,14 @@
-"""Dustbin optimal transport (model.matcher=sinkhorn) and its loss."""
+"""L_match's targets (the rendered correspondences) and its NLL of the dual-softmax match probabilities."""
 
 import torch
 
-from sacpose.losses import assignment_loss
-from sacpose.matching import log_optimal_transport
+from sacpose.geometry import random_rotations
+from sacpose.losses import match_loss, match_targets
 
 
-def test_real_rows_and_columns_of_the_assignment_sum_to_one():
-    scores = 5.0 * torch.randn(3, 5, 7, generator=torch.Generator().manual_seed(0))
-    assign = log_optimal_transport(scores, torch.tensor(0.5), iters=100).exp()  # (3, 6, 8)
-    assert torch.allclose(assign[:, :5].sum(-1), torch.ones(3, 5), atol=1e-4)
-    assert torch.allclose(assign[:, :, :7].sum(1), torch.ones(3, 7), atol=1e-4)
-
-
-def test_a_cell_unlike_every_other_goes_to_the_dustbin_and_a_clear_match_does_not():
-    scores = torch.full((1, 4, 3), -10.0)
-    scores[0, [0, 1, 2], [1, 2, 0]] = 10.0  # query cells 0..2 each see one reference cell; cell 3 sees none
-    assign = log_optimal_transport(scores, torch.tensor(0.0), iters=50).exp()[0]  # (5, 4)
-    assert assign[[0, 1, 2], [1, 2, 0]].min() > 0.95
-    assert assign[3, 3] > 0.99 and assign[3, :3].sum() < 0.01
-
-
-def test_assignment_loss_prefers_the_true_assignment():
-    truth = torch.tensor([[1, 2, 0, -1]])  # (1, 4); reference cells all seen
-    seen_by = torch.tensor([[2, 0, 1]])
-    good = torch.full((1, 4, 3), -10.0)
-    good[0, [0, 1, 2], [1, 2, 0]] = 10.0
-    bad = torch.full((1, 4, 3), -10.0)
-    bad[0, [0, 1, 2], [0, 1, 2]] = 10.0
-    loss = lambda s: assignment_loss(log_optimal_transport(s, torch.tensor(0.0), 50), truth, seen_by)  # noqa: E731
-    assert loss(good) < 0.05 < 5.0 < loss(bad)
-
-
-def test_matchability_loss_is_lowest_at_the_soft_match_probability_of_the_true_cell():
-    from sacpose.losses import matchability_loss
-    logits = torch.tensor([[[4.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])  # (1, 2, 3)
-    targets = torch.tensor([[0, -1]])  # cell 0 truly matches reference 0; cell 1 matches nothing
-    p_true = torch.softmax(logits[0, 0], -1)[0]
-    best = torch.stack([torch.logit(p_true), torch.tensor(-20.0)])[None]  # (1, 2)
-    for shift in (-1.0, 1.0):
-        assert matchability_loss(best, logits, targets) < matchability_loss(best + shift, logits, targets)
-
-
-def test_soft_match_targets_peak_at_the_true_neighbour_and_spread_with_sigma():
-    """loss.match_sigma: each matched query keypoint's target is a distribution over the reference
-    keypoints, highest at the nearest to its moved surface point, narrowing to it as sigma -> 0;
-    unmatched query keypoints and masked reference keypoints get none."""
-    from sacpose.geometry import random_rotations
-    from sacpose.losses import match_loss, match_targets, soft_match_targets
+def test_match_targets_name_the_nearest_reference_keypoint_within_the_radius():
+    """Each query keypoint's target is the reference keypoint nearest its moved surface point, -1 for
+    one far from every reference point; reference keypoints off the object are never a target."""
     gen = torch.Generator().manual_seed(5)
     R = random_rotations(2, gen)  # (2, 3, 3)
     query = 0.4 * torch.randn(2, 6, 3, generator=gen)
@@ -57,13 +18,18 @@ def test_soft_match_targets_peak_at_the_true_neighbour_and_spread_with_sigma():
     query[0, 5] += 3.0  # a query keypoint far from every reference point: no match
     hard = match_targets(query, torch.ones(2, 6), ref, ref_weight, R, radius=0.15)
     assert hard[0, 5] == -1 and hard[1, 2] == -1 and hard[0, 0] == 0
-    wide, narrow = (soft_match_targets(query, ref, ref_weight, R, hard, s) for s in (0.3, 0.01))
-    matched = hard >= 0
-    assert torch.allclose(wide.sum(-1)[matched], torch.ones(int(matched.sum())), atol=1e-5)
-    assert wide[~matched].abs().max() == 0 and wide[1, :, 2].abs().max() == 0
-    assert torch.equal(wide.argmax(-1)[matched], hard[matched])
-    assert (narrow.max(-1).values[matched] > 0.999).all() and (wide.max(-1).values[matched] < 0.99).all()
-    # the loss of logits that put all mass on the true neighbour beats logits one place off
-    logits = torch.full((2, 6, 6), -8.0).scatter(-1, hard.clamp_min(0)[..., None], 8.0)
-    shifted = torch.full((2, 6, 6), -8.0).scatter(-1, (hard.clamp_min(0)[..., None] + 1) % 6, 8.0)
-    assert match_loss(logits, hard, soft_targets=narrow) < 0.01 < 1.0 < match_loss(shifted, hard, soft_targets=narrow)
+    assert (hard[1] != 2).all()
+    off_object = torch.ones(2, 6)
+    off_object[0, 1] = 0  # a query keypoint on the background has no target
+    assert match_targets(query, off_object, ref, ref_weight, R, radius=0.15)[0, 1] == -1
+
+
+def test_match_loss_is_the_nll_of_the_dual_softmax_at_the_true_neighbour():
+    targets = torch.tensor([[0, 2, -1]])  # (1, 3): the third query keypoint matches nothing
+    logits = torch.full((1, 3, 3), -8.0).scatter(-1, torch.tensor([[[0], [2], [1]]]), 8.0)  # mutual peaks
+    shifted = torch.full((1, 3, 3), -8.0).scatter(-1, torch.tensor([[[1], [0], [2]]]), 8.0)  # each one off
+    dual = lambda s: torch.log_softmax(s, dim=-1) + torch.log_softmax(s, dim=-2)  # noqa: E731
+    assert match_loss(dual(logits), targets) < 0.01 < 1.0 < match_loss(dual(shifted), targets)
+    expected = -(dual(logits)[0, 0, 0] + dual(logits)[0, 1, 2]) / 2  # the mean over the matched rows
+    assert torch.allclose(match_loss(dual(logits), targets), expected)
+    assert match_loss(dual(logits), torch.full((1, 3), -1)) == 0  # no match at all: no loss

@@ -107,7 +107,7 @@ def test_forward_shapes_croco_vitb():
 def test_batch_input_contract_and_symmetric_losses_are_finite():
     model = SACPose(TINY, TINY_LOSS)
     losses = model.compute_losses(make_batch(3, TINY.image_size))
-    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "matchability", "rot_error_deg"}
+    assert set(losses) == {"loss", "rec", "mask", "rot", "pts", "geo", "match", "rot_error_deg"}
     assert all(torch.isfinite(v) for v in losses.values())
     assert losses["loss"].requires_grad and not losses["rot_error_deg"].requires_grad
 
@@ -302,16 +302,14 @@ def surface_batch(B: int, S: int, grid: int, seed: int = 0) -> dict[str, torch.T
     return batch
 
 
-@pytest.mark.parametrize("points", ["object", "match"])
 @pytest.mark.parametrize("keypoints", ["dense", "learned"])
-def test_object_points_with_geometry_loss_train_every_parameter(keypoints, points):
+def test_match_points_with_geometry_loss_train_every_parameter(keypoints):
     torch.manual_seed(0)
-    cfg = replace(TINY, points=points, keypoints=keypoints)
+    cfg = replace(TINY, points="match", keypoints=keypoints)
     model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
     losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.grid_size))
     losses["loss"].backward()
-    assert losses["geo"] > 0 and torch.isfinite(losses["loss"])
-    assert (losses["match"] > 0) == (points == "match")
+    assert losses["geo"] > 0 and losses["match"] > 0 and torch.isfinite(losses["loss"])
     assert params_without_grad(model) == []
     model.eval()
     b = make_batch(2, cfg.image_size)
@@ -422,7 +420,7 @@ def test_cross_rope_off_makes_cross_attention_blind_to_the_other_images_position
 @pytest.mark.parametrize("cell_position", [True, False])
 def test_cell_features_carry_their_position_only_with_the_cell_code(cell_position):
     """model.cell_position: with the code, cells of the same stem feature and token context
-    differ by where they are; without it they are the same cell to the matcher."""
+    differ by where they are; without it they are the same cell to the match."""
     torch.manual_seed(0)
     cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, cell_position=cell_position)
     model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
@@ -472,26 +470,9 @@ def test_fine_blocks_let_a_query_cell_see_the_reference_cells_and_train_every_pa
     assert before.shape == (1, 64, cfg.embed_dim) and ((before - after).abs().sum(-1) > 1e-6).all()
 
 
-def test_sinkhorn_matcher_trains_every_parameter_and_weights_cells_by_their_matchability():
+def test_dual_softmax_matching_trains_every_parameter_and_prefers_mutual_matches():
     torch.manual_seed(0)
-    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, matcher="sinkhorn")
-    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
-    assert not hasattr(model.pose_head, "conf")  # the dustbin, not an MLP, gives the confidence
-    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
-    losses["loss"].backward()
-    assert losses["match"] > 0 and torch.isfinite(losses["loss"])
-    assert params_without_grad(model) == []
-    model.eval()
-    b = make_batch(2, cfg.image_size)
-    out = model(b["query"], b["ref"], reconstruct=False)
-    real_mass = out["match_log_assign"][:, :-1, :-1].exp().sum(-1)  # (B, M)
-    assert torch.allclose(out["confidence"], real_mass) and ((real_mass > 0) & (real_mass < 1)).all()
-    assert is_rotation(out["dR"])
-
-
-def test_dual_softmax_matcher_trains_every_parameter_and_prefers_mutual_matches():
-    torch.manual_seed(0)
-    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, matcher="dual_softmax")
+    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8)
     model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
     losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
     losses["loss"].backward()
@@ -509,30 +490,7 @@ def test_dual_softmax_matcher_trains_every_parameter_and_prefers_mutual_matches(
     assert torch.allclose(dual[0, :, 0], torch.tensor([0.5, 0.5]), atol=1e-3)
 
 
-def test_match_context_matches_the_reference_cells_refined_by_the_query():
-    """With model.match_context the reference cells matched against carry what they found in the
-    query: the same reference image gives other match features beside another query image."""
-    torch.manual_seed(0)
-    cfg = replace(TINY, patch_embed="conv", points="match", keypoints="dense", match_grid=8, match_context=True)
-    model = SACPose(cfg, LossConfig(geometry_weight=1.0, match_weight=1.0, match_radius=2.0))
-    losses = model.compute_losses(surface_batch(2, cfg.image_size, cfg.points_grid))
-    losses["loss"].backward()
-    assert params_without_grad(model) == [] and torch.isfinite(losses["loss"])
-    model.eval()
-    seen = []
-    model.pose_head.register_forward_hook(lambda module, args, output: seen.append(args[4]))
-    b, other = make_batch(2, cfg.image_size), make_batch(2, cfg.image_size, seed=1)
-    with torch.no_grad():
-        out = model(b["query"], b["ref"], reconstruct=False)
-        model(other["query"], b["ref"], reconstruct=False)
-        sym = model(b["query"], b["ref"], symmetric=True, reconstruct=False)
-    assert seen[0].shape == (2, 64, cfg.embed_dim) and not torch.allclose(seen[0], seen[1], atol=1e-4)
-    assert torch.allclose(sym["dR"][:2], out["dR"], atol=1e-5) and is_rotation(out["dR"])  # inference = the first half
-    with pytest.raises(ValueError, match="match_context"):
-        ModelConfig(points="object", match_grid=0, match_context=True)
-
-
-@pytest.mark.parametrize("kwargs, message", [(dict(match_grid=6), "stem stage"), (dict(match_grid=8, points="object"), "points=match"),
+@pytest.mark.parametrize("kwargs, message", [(dict(match_grid=6), "stem stage"), (dict(match_grid=8, points="ray"), "points=match"),
                                              (dict(match_grid=8, patch_embed="linear"), "patch_embed=conv")])
 def test_match_grid_must_be_a_stem_stage_of_the_matching_head(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -551,7 +509,7 @@ def test_geometry_loss_is_zero_at_the_rendered_points_and_ignores_the_background
     assert geometry_loss(target, target @ dR, target, weight, dR) > 1e-2  # transposed dR is wrong
 
 
-def test_geometry_loss_needs_object_points():
+def test_geometry_loss_needs_match_points():
     with pytest.raises(ValueError, match="geometry_weight"):
         SACPose(replace(TINY, points="ray"), LossConfig(geometry_weight=1.0))
 
@@ -600,3 +558,23 @@ def test_cross_attention_off_leaves_every_correspondence_block_blind_to_the_othe
             assert changed < 1e-6 if not cross_attention else changed > 1e-4
     # off: every block saw the same query input twice; on: the first one's output already differs
     assert compared == len(blocks) if not cross_attention else compared >= 1
+
+
+@pytest.mark.parametrize("self_attention", [True, False])
+def test_self_attention_off_leaves_each_cell_blind_to_the_others_of_its_image(self_attention):
+    """model.self_attention=False (the paper's 'w/o Self'): in every correspondence and fine block of
+    the model, changing one query token's input changes no other token's output."""
+    from sacpose.attention import CrossBlock
+    torch.manual_seed(0)
+    model = SACPose(replace(ModelConfig(), self_attention=self_attention)).eval()
+    blocks = [m for part in (model.correspondence, model.fine) for m in part.modules() if isinstance(m, CrossBlock)]
+    assert len(blocks) == ModelConfig().correspondence_depth + ModelConfig().fine_depth
+    for block in blocks:
+        for weight in block.parameters():  # trained-like weights: some projections start at zero
+            weight.data.normal_(0.0, 0.2)
+        x, ctx = torch.randn(1, 16, ModelConfig().embed_dim), torch.randn(1, 16, ModelConfig().embed_dim)
+        moved = x.clone()
+        moved[0, 0] += torch.randn(ModelConfig().embed_dim)  # (a constant would vanish in the layer norm)
+        with torch.no_grad():
+            others = (block(x, ctx) - block(moved, ctx))[0, 1:].abs().max()
+        assert (others < 1e-6) if not self_attention else (others > 1e-4)

@@ -157,12 +157,10 @@ def one_thread():
 # params.yaml as it is (dense keypoints, matched object points, L_geo and L_match), and the same
 # with the paper's learned keypoints (mask-steered heatmaps, points sampled through the heatmaps).
 LEARNED = {"keypoints": "learned", "n_kpt": 16, "keypoint_depth": 2, "match_grid": 0}
-# and matched again on the 16x16 sub-cells (model.refine_grid): their surface points, pooled to the cells
-REFINED = {"refine_grid": 16}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("overrides", [{}, LEARNED, REFINED], ids=["params", "learned-keypoints", "sub-cells"])
+@pytest.mark.parametrize("overrides", [{}, LEARNED], ids=["params", "learned-keypoints"])
 def test_overfit_eight_pairs(one_thread, overrides):
     model_cfg = dataclasses.replace(load_params(Path(__file__).resolve().parents[1] / "params.yaml").model, **overrides)
     batch = fixed_pairs(grid=model_cfg.points_grid)  # surface points on the grid the pose head solves on

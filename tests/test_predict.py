@@ -2,17 +2,19 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from pipeline.config import to_mapping
 from pipeline.meshsets.procedural import make_object
 from render import RenderConfig, make_renderer
 from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting
-from sacpose.checkpoint import FORMAT_VERSION, load_model, save_model
+from sacpose.checkpoint import FORMAT_VERSION, CheckpointError, load_model, save_model
 from sacpose.model import SACPose
 from sacpose.predict import predict, read_rgba
 from tests.tiny import TINY_LOSS, TINY_MODEL, tiny_params_sections
@@ -138,15 +140,73 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
 def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_path):
     """Files written before `model.match_grid` existed matched between the tokens: they must load
     as that model although the field's default is now the stem's finer cells."""
-    from dataclasses import replace
-
-    from pipeline.config import to_mapping
     cfg = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=0)
     model = SACPose(cfg, TINY_LOSS)
-    sections = {"model": to_mapping(cfg), "loss": to_mapping(TINY_LOSS)}
-    for later in ("match_grid", "svd_centre", "fine_depth", "matcher", "match_context"):
+    sections = {"model": {**to_mapping(cfg), "matcher": "dual_softmax"}, "loss": to_mapping(TINY_LOSS)}
+    for later in ("match_grid", "svd_centre", "fine_depth"):
         del sections["model"][later]  # as an older file stores it
     save_model(tmp_path / "old.pt", model, sections)
     loaded, _ = load_model(tmp_path / "old.pt")
     assert loaded.cfg.match_grid == 0 and loaded.fine is None and loaded.cfg.svd_centre is False
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+
+
+# The match model of the CPU default at the tiny sizes, and the removed options (docs/decisions.md) as a
+# file written before their removal stores them, at the values this code builds.
+MATCH = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=8)
+REMOVED_AS_BUILT = {"model": {"matcher": "dual_softmax", "sinkhorn_iters": 10, "match_context": False, "refine_grid": 0,
+                              "refine_dim": 64, "refine_window": 4},
+                    "loss": {"matchability_weight": 0.0, "match_sigma": 0.0}}
+
+
+def _file_with(tmp_path, model, cfg, removed: dict, name: str = "older.pt"):
+    sections = {"model": {**to_mapping(cfg), **removed.get("model", {})},
+                "loss": {**to_mapping(TINY_LOSS), **removed.get("loss", {})}}
+    for key in removed.get("absent", ()):
+        del sections["model"][key]
+    save_model(tmp_path / name, model, sections)
+    return tmp_path / name
+
+
+def test_model_file_with_removed_options_at_the_built_values_loads_and_answers_as_before(tmp_path):
+    torch.manual_seed(0)
+    model = SACPose(MATCH, TINY_LOSS).eval()
+    loaded, meta = load_model(_file_with(tmp_path, model, MATCH, REMOVED_AS_BUILT))
+    assert loaded.cfg == MATCH and meta["params"]["model"]["matcher"] == "dual_softmax"
+    g = torch.Generator().manual_seed(1)
+    query, ref = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    for views in ("given", "mirror_swap"):
+        want, got = model.estimate(query, ref, views), loaded.estimate(query, ref, views)
+        assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+
+
+def test_ray_model_file_without_a_matcher_loads(tmp_path):
+    """The matcher only chose how the matching head matched: a ray model (the paper's) had none, so a
+    file from before `model.matcher` existed holds a model this code builds."""
+    torch.manual_seed(0)
+    model = SACPose(TINY_MODEL, TINY_LOSS)
+    loaded, _ = load_model(_file_with(tmp_path, model, TINY_MODEL, {"absent": ()}))
+    assert loaded.cfg == TINY_MODEL
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+
+
+@pytest.mark.parametrize("removed, key, value", [
+    ({"model": {"matcher": "sinkhorn"}}, "model.matcher", "'sinkhorn'"),
+    ({"model": {"matcher": "softmax"}}, "model.matcher", "'softmax'"),
+    ({"absent": ("matcher",)}, "model.matcher", "'softmax'"),  # a file from before the key: the row softmax
+    ({"model": {"match_context": True}}, "model.match_context", "True"),
+    ({"model": {"refine_grid": 16}}, "model.refine_grid", "16"),
+    ({"loss": {"matchability_weight": 1.0}}, "loss.matchability_weight", "1.0"),
+    ({"loss": {"match_sigma": 0.08}}, "loss.match_sigma", "0.08"),
+    ({"model": {"points": "object"}}, "model.points", "'object'"),
+])
+def test_model_file_with_a_removed_option_in_use_is_refused_naming_it(tmp_path, removed, key, value):
+    model = SACPose(MATCH, TINY_LOSS)
+    removed = {**removed, "model": {**REMOVED_AS_BUILT["model"], **removed.get("model", {})},
+               "loss": {**REMOVED_AS_BUILT["loss"], **removed.get("loss", {})}}
+    path = _file_with(tmp_path, model, MATCH, removed)
+    with pytest.raises(CheckpointError) as err:
+        load_model(path)
+    message = str(err.value)
+    assert str(path) in message and f"{key} is " in message and value in message, message
+    assert "removed" in message and "docs/decisions.md" in message, message

@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.pairs.loader import PairDataset
 from pipeline.pairs import augment as aug
-from tests.synthetic_views import MARKER, MARKER_RADIUS, OBJECTS, body_axes, build_packed
+from tests.synthetic_views import MARKER, MARKER_RADIUS, body_axes, build_packed
 
 
 @pytest.fixture(scope="module")
@@ -55,29 +55,6 @@ def test_patch_points_follow_the_pair_rotation(packed):
         far.append(np.median(np.linalg.norm(q[:, None] - r[None], axis=-1).min(1)))
     # the ellipsoids are nearly symmetric, so even dR = I lands close: the margin is modest
     assert np.median(near) < 0.04 and np.median(near) < 0.7 * np.median(far), (np.median(near), np.median(far))
-
-
-def test_mirrored_pairs_carry_the_mirrored_objects_points(packed):
-    """With train.augment_mirror_p the points are the mirrored object's (x negated) on the flipped
-    grid: each cell's weight still follows its pixels, and dR still takes the query's points onto the
-    reference's visible surface (it would not, were the label or the points mirrored alone)."""
-    grid = 16
-    plain = PairDataset(packed["shards"] / "train", 64, seed=3, points_grid=grid, inplane_p=1.0)
-    mirrored = PairDataset(packed["shards"] / "train", 64, seed=3, points_grid=grid, inplane_p=1.0, mirror_p=1.0)
-    near, label_only = [], []
-    for index in range(0, len(plain), 5):
-        a, b = plain[(0, index)], mirrored[(0, index)]
-        for side in ("query", "ref"):
-            pa, pb = (s[f"{side}_points"].numpy().reshape(grid, grid, 3) for s in (a, b))
-            assert np.allclose(pb[:, ::-1], pa * [-1.0, 1.0, 1.0])
-            weight = b[f"{side}_points_weight"].numpy().reshape(grid, grid)
-            coverage = b[f"{side}_mask"].numpy().reshape(grid, 4, grid, 4).astype(float).mean(axis=(1, 3))
-            assert np.all(coverage[weight > 0] > 0)
-        q = b["query_points"].numpy()[b["query_points_weight"].numpy() > 0]
-        r = b["ref_points"].numpy()[b["ref_points_weight"].numpy() > 0]
-        near.append(np.median(np.linalg.norm((q @ b["dR"].numpy().T)[:, None] - r[None], axis=-1).min(1)))
-        label_only.append(np.median(np.linalg.norm((q @ a["dR"].numpy().T)[:, None] - r[None], axis=-1).min(1)))
-    assert np.median(near) < 0.04 and np.median(near) < 0.8 * np.median(label_only), (np.median(near), np.median(label_only))
 
 
 def test_views_without_depth_give_zero_weight(tmp_path):

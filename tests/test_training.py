@@ -71,41 +71,6 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path):
         assert torch.equal(a, b), name
 
 
-def test_ema_returns_the_moving_average_of_the_step_weights(tmp_path):
-    """train.ema_decay: the model returned is the exponential moving average of the weights after
-    each step (the first step's weights to start); the steps themselves are a plain run's."""
-    loader = DataLoader(RandomPairs(), batch_size=8)  # one step an epoch, so each epoch's end is a step's
-    decay, model, after = 0.6, _model(), []
-    averaged = train(model, loader, _cfg(epochs=4, ema_decay=decay), tmp_path / "ema" / "last.pt", "fp",
-                     on_epoch=lambda epoch, _: after.append({k: v.clone() for k, v in model.state_dict().items()}))
-    plain = train(_model(), loader, _cfg(epochs=4), tmp_path / "plain" / "last.pt", "fp").state_dict()
-    for name, value in averaged.state_dict().items():
-        assert torch.equal(after[-1][name], plain[name]), name  # the average does not steer the steps
-        if not value.is_floating_point():
-            continue
-        expected = after[0][name].double()
-        for weights in after[1:]:
-            expected = decay * expected + (1 - decay) * weights[name].double()
-        assert torch.allclose(value.double(), expected, atol=1e-6), name
-        if name.endswith("weight") and value.ndim > 1:
-            assert not torch.allclose(value, after[-1][name], atol=1e-6), name  # not the last weights
-
-
-def test_resume_with_ema_equals_uninterrupted_run(tmp_path):
-    loader = DataLoader(RandomPairs(), batch_size=4)
-    reference = train(_model(), loader, _cfg(ema_decay=0.9), tmp_path / "a" / "last.pt", "fp")
-
-    def stop_after_first_epoch(epoch, _summary):
-        if epoch == 0:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        train(_model(), loader, _cfg(ema_decay=0.9), tmp_path / "b" / "last.pt", "fp", on_epoch=stop_after_first_epoch)
-    resumed = train(_model(seed=123), loader, _cfg(ema_decay=0.9), tmp_path / "b" / "last.pt", "fp")
-    for (name, a), (_, b) in zip(reference.state_dict().items(), resumed.state_dict().items()):
-        assert torch.equal(a, b), name
-
-
 def test_checkpoint_of_other_params_is_not_resumed(tmp_path):
     """An interrupted run's checkpoint, then a run with other params (another fingerprint): from scratch."""
     loader = DataLoader(RandomPairs(), batch_size=4)

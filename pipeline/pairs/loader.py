@@ -52,7 +52,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 from pipeline.pairs import augment as aug
 from pipeline.pairs.shards import binary_column, decode_png, decode_view, open_table, read_manifest, verify_split
 from pipeline.pairs.shards import decode_depth_crop
-from sacpose.geometry import angular_error_deg, mirror_points, mirror_rotation
+from sacpose.geometry import angular_error_deg
 from sacpose.preprocess import CanonicalTurn, fold_inplane, patch_surface_points, prepare_view, turn_image
 
 
@@ -65,7 +65,7 @@ class PairDataset(Dataset):
     def __init__(self, split_dir: str | Path, image_size: int, augment: bool | None = None, seed: int = 0,
                  inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False,
                  points_grid: int = 0, residual_turn_p: float = 0.0, residual_turn_deg: float = 180.0,
-                 colour_p: float = 0.0, colour_strength: float = 0.3, mirror_p: float = 0.0):
+                 colour_p: float = 0.0, colour_strength: float = 0.3):
         self.split_dir = Path(split_dir)
         manifest = verify_split(self.split_dir) if verify else read_manifest(self.split_dir)
         self.split = manifest["split"]
@@ -75,7 +75,6 @@ class PairDataset(Dataset):
         self.canonical = bool(canonical)
         self.residual_turn_p, self.residual_turn_deg = float(residual_turn_p), float(residual_turn_deg)
         self.colour_p, self.colour_strength = float(colour_p), float(colour_strength)
-        self.mirror_p = float(mirror_p)
         self.points_grid = int(points_grid)
         if self.points_grid and self.image_size % self.points_grid:
             raise ValueError(f"points_grid={points_grid} must divide image_size={image_size}")
@@ -154,14 +153,6 @@ class PairDataset(Dataset):
         return tuple(aug.Perturbation(float(p[f"{side}_theta_deg"][index]), int(p[f"{side}_bg"][index]),
                                       int(p[f"{side}_bg_seed"][index])) for side in ("query", "ref"))
 
-    def mirrored(self, index: int, epoch: int | None = None) -> bool:
-        """Whether training pair ``index`` is mirrored this epoch: its own stream of (seed, epoch, index),
-        so ``mirror_p`` moves no other draw."""
-        if not self.augment or self.mirror_p <= 0:
-            return False
-        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, index, MIRROR_STREAM])
-        return bool(rng.random() < self.mirror_p)
-
     def given_image(self, view: int, theta_deg: float, rgba: np.ndarray | None = None) -> np.ndarray:
         """(h, w, 4) RGBA of global view ``view`` as the model's input is given it: the stored crop
         turned by its perturbation's ``theta_deg`` about the principal point (0: the stored crop)."""
@@ -218,35 +209,10 @@ class PairDataset(Dataset):
             "ref_points": torch.from_numpy(ref_points[0]), "ref_points_weight": torch.from_numpy(ref_points[1])}
         sample |= {"query": query, "ref": ref, "query_mask": query_mask, "ref_mask": ref_mask,
                    "dR": torch.from_numpy((R_ref @ R_query.T).astype(np.float32))}
-        if self.mirrored(index, epoch):
-            sample = mirror_sample(sample, self.points_grid)
         return sample | {
                 "query_canonical_deg": query_turn, "ref_canonical_deg": ref_turn,
                 "pair_id": int(self.pairs["pair_id"][index]),
                 "object_id": self.pairs["object_id"][index], "category": self.pairs["category"][index]}
-
-
-MIRROR_STREAM = 0x6D6972  # "mir": the mirror draw's own stream key
-
-
-def mirror_sample(sample: dict, points_grid: int) -> dict:
-    """The pair as it would look with its object mirrored left-right: both images and masks flipped
-    about their vertical centre line, the surface points' x (OpenCV: right) negated and their grid
-    flipped the same way, and dR -> F dR F with F = diag(-1, 1, 1) (again a rotation).
-
-    Exact for the object-centred points and the rotation; the image is the mirrored scene's up to
-    where the principal point sits in the crop, which the model never sees. The canonical turn,
-    measured before, stays canonical: mirroring keeps which side is bright below the centroid.
-    """
-    out = dict(sample)
-    for key in ("query", "ref", "query_mask", "ref_mask"):
-        out[key] = torch.flip(sample[key], dims=(-1,))  # (C, H, W): columns reversed
-    for side in ("query", "ref") if "query_points" in sample else ():
-        points = sample[f"{side}_points"].reshape(points_grid, points_grid, 3).flip(1)  # (g, g, 3) columns reversed
-        out[f"{side}_points"] = mirror_points(points).reshape(-1, 3)
-        out[f"{side}_points_weight"] = sample[f"{side}_points_weight"].reshape(points_grid, points_grid).flip(1).reshape(-1)
-    out["dR"] = mirror_rotation(sample["dR"])
-    return out
 
 
 def augment_options(cfg, model_cfg, points_grid: int) -> dict:
@@ -255,8 +221,7 @@ def augment_options(cfg, model_cfg, points_grid: int) -> dict:
     return dict(inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
                 canonical=model_cfg.canonical_inplane, points_grid=points_grid,
                 residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg,
-                colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength,
-                mirror_p=cfg.augment_mirror_p)
+                colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength)
 
 
 PAIR_COLUMNS = ("pair_id", "object_id", "category", "query", "ref", "query_view", "ref_view", "angle_deg",
