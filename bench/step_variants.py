@@ -14,11 +14,9 @@ Without ``--variant`` it measures the previous defaults against the current defa
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +24,7 @@ import torch
 import yaml
 
 from bench.model import PARAMS, make_batch
-from pipeline.params import load_params
+from pipeline.params import load_params, parse_params
 from sacpose import SACPose
 from sacpose.training import LossModule, make_optimizer, seed_everything
 from pipeline.params import apply_overrides
@@ -50,13 +48,7 @@ def parse_variant(spec: str) -> tuple[str, list[str]]:
 
 def variant_params(raw: dict, overrides: list[str]):
     """params.yaml's mapping with a probe's key=value overrides, validated by pipeline.params like any params file."""
-    raw = apply_overrides(copy.deepcopy(raw), overrides)
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        yaml.safe_dump(raw, f)
-    try:
-        return load_params(Path(f.name))
-    finally:
-        os.unlink(f.name)
+    return parse_params(apply_overrides(raw, overrides), "params.yaml with -S")
 
 
 class Variant:

@@ -20,7 +20,7 @@ from render.config import RenderConfig
 from sacpose.config import LossConfig, ModelConfig
 from sacpose.config import TrainConfig
 
-__all__ = ["Params", "ParamsError", "apply_overrides", "apply_profile", "load_params", "profile_overrides", "read_params_mapping",
+__all__ = ["Params", "ParamsError", "apply_overrides", "apply_profile", "params_with_overrides", "load_params", "profile_overrides", "read_params_mapping",
            "section_digest"]
 
 
@@ -314,6 +314,12 @@ def apply_overrides(base: dict[str, Any], overrides: list[str], source: str = "-
             value = float(value)  # 3e-4: a float in YAML 1.2 (and to dvc exp run -S), a string to PyYAML
         node[leaf] = value
     return apply_profile(base, profile, source)
+
+
+def params_with_overrides(overrides: list[str], path: str | Path = "params.yaml") -> Params:
+    """A params file with ``-S key=value`` overrides, validated like the file itself (the probes' and
+    benchmarks' way to vary one setting without writing a file)."""
+    return parse_params(apply_overrides(read_params_mapping(Path(path)), overrides), f"{path} with -S")
 
 
 def load_params(path: str | Path = "params.yaml", sections: tuple[str, ...] = (),

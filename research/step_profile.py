@@ -16,10 +16,9 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 
 from pipeline.pairs.loader import augment_options, make_loader
-from pipeline.params import apply_overrides, load_params
+from pipeline.params import params_with_overrides
 from sacpose.model import SACPose
 from sacpose.training import LossModule, make_optimizer, seed_everything
 
@@ -37,10 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    raw = apply_overrides(yaml.safe_load(Path("params.yaml").read_text()), args.set)
-    tmp = Path("/tmp/step-profile-params.yaml")
-    tmp.write_text(yaml.safe_dump(raw))
-    params = load_params(tmp)
+    params = params_with_overrides(args.set)
     cfg, mcfg = params.train, params.model
     seed_everything(cfg.seed, cfg.deterministic)
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0

@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 
 from pipeline.pairs.loader import augment_options, make_loader
-from pipeline.params import apply_overrides, load_params
+from pipeline.params import params_with_overrides
 from sacpose.metrics import summarise_errors
 from sacpose.model import SACPose
 from sacpose.training import (
@@ -56,10 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    raw = apply_overrides(yaml.safe_load(Path("params.yaml").read_text()), args.set)
-    tmp = Path(f"/tmp/probe-{args.name}.yaml")
-    tmp.write_text(yaml.safe_dump(raw))
-    params = load_params(tmp)
+    params = params_with_overrides(args.set)
     cfg, mcfg = params.train, params.model
     seed_everything(cfg.seed, cfg.deterministic)
     points_grid = mcfg.points_grid if params.loss.geometry_weight > 0 else 0

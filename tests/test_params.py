@@ -169,3 +169,7 @@ def test_overrides_are_the_inverse_of_a_profiles_overrides_and_reject_unknown_ke
         apply_overrides(base, ["train.lrr=1"])
     with pytest.raises(ParamsError, match="expected key.sub=value"):
         apply_overrides(base, ["train.lr"])
+    from pipeline.params import params_with_overrides
+    assert params_with_overrides(["train.lr=3e-4"], repo_root / "params.yaml").train.lr == 3e-4
+    with pytest.raises(ParamsError, match=r"with -S: train.lr: -1.0 is below the minimum"):
+        params_with_overrides(["train.lr=-1"], repo_root / "params.yaml")
