@@ -20,10 +20,13 @@ from .config import LossConfig, ModelConfig
 from .confidence import Calibration
 from .model import SACPose
 
-FORMAT_VERSION = 1
-# Fields added after files of this version were written, with the value that builds those files'
-# models (a field's default may since have changed: model.match_grid defaults to 8 now). Some were
-# removed since (FIELDS_REMOVED): a file lacking one of those holds the value given here.
+# 2: every field of the config is stored. 1 (still read): files written while fields were being added,
+# so a field may be absent, and some fields since removed may be present.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+# Fields added after version-1 files were written, with the value that builds those files' models (a
+# field's default may since have changed: model.match_grid defaults to 8 now). Some were removed since
+# (FIELDS_REMOVED): a version-1 file lacking one of those holds the value given here.
 FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0, "svd_centre": False, "fine_depth": 0, "matcher": "softmax",
                                     "match_context": False, "test_time_views": "given", "triangulate_iters": 0,
                                     "triangulate_train": False, "refine_grid": 0},
@@ -71,10 +74,10 @@ def _removed(path: Path, cls, key: str, value, absent: bool, accepted: str, what
         f"the file (models/sacpose.provenance.json beside it names the commit) or retrain")
 
 
-def _config(cls, section: dict | None, path: Path):
+def _config(cls, section: dict | None, path: Path, version: int = FORMAT_VERSION):
     fields = {f.name for f in dataclasses.fields(cls)}
     stored = dict(section or {})
-    section = {**FIELDS_ADDED_LATER.get(cls, {}), **stored}
+    section = {**(FIELDS_ADDED_LATER.get(cls, {}) if version == 1 else {}), **stored}
     for key, (accepts, accepted) in FIELDS_REMOVED.get(cls, {}).items():
         if key in section:
             value = section.pop(key)
@@ -114,14 +117,14 @@ def load_model(path: Path, device: torch.device | str = "cpu") -> tuple[SACPose,
     if not isinstance(state, dict) or "model" not in state:
         raise CheckpointError(f"{path}: not a SAC-Pose model file (no 'model' entry)")
     version = state.get("version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise CheckpointError(f"{path}: model file format version {version!r}, this code reads version "
                               f"{FORMAT_VERSION}; retrain with this code or use the code version that wrote "
                               f"it (models/sacpose.provenance.json beside the file names the commit)")
     params = state.get("params") or {}
     # The stored weights replace any pretrained backbone: do not require that file here.
-    model_cfg = dataclasses.replace(_config(ModelConfig, params.get("model"), path), backbone_weights=None)
-    model = SACPose(model_cfg, _config(LossConfig, params.get("loss"), path))
+    model_cfg = dataclasses.replace(_config(ModelConfig, params.get("model"), path, version), backbone_weights=None)
+    model = SACPose(model_cfg, _config(LossConfig, params.get("loss"), path, version))
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as err:

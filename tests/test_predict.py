@@ -146,7 +146,7 @@ def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_pat
     for later in ("match_grid", "svd_centre", "fine_depth"):
         del sections["model"][later]  # as an older file stores it
     save_model(tmp_path / "old.pt", model, sections)
-    loaded, _ = load_model(tmp_path / "old.pt")
+    loaded, _ = load_model(as_version_1(tmp_path / "old.pt"))
     assert loaded.cfg.match_grid == 0 and loaded.fine is None and loaded.cfg.svd_centre is False
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
 
@@ -159,13 +159,32 @@ REMOVED_AS_BUILT = {"model": {"matcher": "dual_softmax", "sinkhorn_iters": 10, "
                     "loss": {"matchability_weight": 0.0, "match_sigma": 0.0}}
 
 
+def as_version_1(path):
+    """Mark a model file as written by format version 1 (fields could be absent then)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    torch.save({**state, "version": 1}, path)
+    return path
+
+
 def _file_with(tmp_path, model, cfg, removed: dict, name: str = "older.pt"):
     sections = {"model": {**to_mapping(cfg), **removed.get("model", {})},
                 "loss": {**to_mapping(TINY_LOSS), **removed.get("loss", {})}}
     for key in removed.get("absent", ()):
         del sections["model"][key]
     save_model(tmp_path / name, model, sections)
-    return tmp_path / name
+    return as_version_1(tmp_path / name)
+
+
+def test_a_model_file_this_code_writes_loads_for_every_head(tmp_path):
+    """Version 2 stores every field: the default's matching head loads although the file has no
+    (removed) matcher key, which a version-1 file's absence would read as the row softmax."""
+    for name, cfg in (("match", MATCH), ("ray", TINY_MODEL)):
+        torch.manual_seed(0)
+        model = SACPose(cfg, TINY_LOSS)
+        save_model(tmp_path / f"{name}.pt", model, {"model": to_mapping(cfg), "loss": to_mapping(TINY_LOSS)})
+        loaded, meta = load_model(tmp_path / f"{name}.pt")
+        assert meta["version"] == FORMAT_VERSION and loaded.cfg == cfg
+        assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
 
 
 def test_model_file_with_removed_options_at_the_built_values_loads_and_answers_as_before(tmp_path):
