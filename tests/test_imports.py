@@ -2,7 +2,7 @@
 
 The graph is every import a file holds (``tests.test_stage_deps.imported_modules``: function-level
 ones included, a package's ``__init__`` with its modules), over pipeline/, render/, sacpose/,
-scripts/, bench/ and tests/. ``render`` and ``sacpose`` are libraries of their own: they never
+scripts/, research/, bench/ and tests/. ``render`` and ``sacpose`` are libraries of their own: they never
 import each other or ``pipeline``.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 from tests.dvc_stages import ROOT
 from tests.test_stage_deps import _dotted, import_closure, imported_modules
 
-PACKAGES = ("pipeline", "render", "sacpose", "scripts", "bench", "tests")
+PACKAGES = ("pipeline", "render", "sacpose", "scripts", "research", "bench", "tests")
 
 
 def import_graph(root: Path = ROOT, packages=PACKAGES) -> dict[Path, set[Path]]:
