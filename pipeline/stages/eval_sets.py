@@ -50,7 +50,7 @@ def meshes_config(spec: MeshSetSpec, work: Path) -> MeshesConfig:
     if spec.source == "procedural":
         return MeshesConfig(source="procedural", seed=spec.seed, objects_per_category=spec.objects_per_category,
                             assemblies=0, shape_families=ShapeFamilies(), categories=spec.categories,
-                            appearance=spec.appearance)
+                            appearance=spec.appearance, appearance_categories=())  # the set's look on all its objects
     if spec.source == "pybullet_data":
         return MeshesConfig(source=str(pybullet_set.fetch(work / "pybullet_data")))
     return MeshesConfig(source=spec.source)
