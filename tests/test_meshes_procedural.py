@@ -243,7 +243,7 @@ def test_appearance_categories_recolour_only_the_named_categories(tmp_path):
 
     base = dict(categories=("mug", "assembly"), objects_per_category=2, assemblies=2, workers=1)
     plain = AppearanceWeights(parts=0.0, plain=1.0)
-    before = colours(MeshesConfig(**base), tmp_path / "a")
+    before = colours(MeshesConfig(**base, appearance=AppearanceWeights()), tmp_path / "a")  # parts alone
     after = colours(MeshesConfig(**base, appearance=plain, appearance_categories=("assembly",)), tmp_path / "b")
     for object_id, original in before.items():
         if object_id.startswith("mug"):  # not named: the original colouring, byte for byte
