@@ -3,7 +3,8 @@
     python -m scripts.exp_table [--json exps.json] > ablations.md
 
 Without --json it runs `dvc exp show --json` itself. Columns: experiment, the params that
-differ between experiments, then test mAE / Acc@15 / Acc@30 of the model.
+differ between experiments, then the model's test mAE, Acc@30, gain over canonical and val mAE
+(metrics/headline.json).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def rows_from(exps: list) -> list[dict]:
         for entry in [commit] + [e for group in commit.get("experiments") or [] for e in group.get("revs", [])]:
             data = entry.get("data") or {}
             params = _flatten((data.get("params") or {}).get("params.yaml", {}).get("data", {}))
-            metrics = _flatten((data.get("metrics") or {}).get("metrics/eval.json", {}).get("data", {}))
+            metrics = _flatten((data.get("metrics") or {}).get("metrics/headline.json", {}).get("data", {}))
             rows.append({"name": entry.get("name") or entry.get("rev", "")[:7], "params": params, "metrics": metrics})
     return rows
 
@@ -39,8 +40,8 @@ def rows_from(exps: list) -> list[dict]:
 def table(rows: list[dict]) -> str:
     keys = sorted({k for r in rows for k in r["params"]})
     varying = [k for k in keys if len({json.dumps(r["params"].get(k)) for r in rows}) > 1]
-    metric_keys = [("test.sacpose.mae_deg", "test mAE"), ("test.sacpose.acc15", "Acc@15"),
-                   ("test.sacpose.acc30", "Acc@30"), ("val.sacpose.mae_deg", "val mAE")]
+    metric_keys = [("test.mae", "test mAE"), ("test.acc30", "Acc@30"), ("test.gain", "gain over canonical"),
+                   ("val.mae", "val mAE")]
     header = ["experiment"] + varying + [label for _, label in metric_keys]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:

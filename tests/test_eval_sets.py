@@ -54,7 +54,7 @@ def test_evaluate_scores_each_set_as_its_own_section(built, tmp_path):
     torch.manual_seed(0)
     save_model(tmp_path / "model.pt", SACPose(TINY_MODEL, TINY_LOSS).eval(), tiny_params_sections())
     paths = evaluate.EvaluatePaths(packed["shards"], tmp_path / "model.pt", tmp_path / "eval.json",
-                                   tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots",
+                                   tmp_path / "headline.json", tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots",
                                    built["paths"].out)
     evaluate.run(built["params"], paths)
     report = json.loads(paths.metrics.read_text())

@@ -114,7 +114,7 @@ def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_i
     # each split its own baselines (evaluate.val_baselines: the default leaves SIFT to the test pairs)
     params = parse_params({"evaluate": {"baselines": ["identity", "canonical"], "val_baselines": ["identity"], "mesh_sets": []}})
     paths = evaluate.EvaluatePaths(packed["shards"], tmp_path / "model.pt", tmp_path / "eval.json",
-                                   tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots",
+                                   tmp_path / "headline.json", tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots",
                                    tmp_path / "eval_sets")
     evaluate.run(params, paths)
     report, breakdown = json.loads(paths.metrics.read_text()), json.loads(paths.breakdown.read_text())

@@ -205,17 +205,19 @@ def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
     assert ran_stages(output) == [s for s in STAGES if s != "eval_sets"]
     shown = dvc(workdir, "exp", "show", "--json")
     assert "external" in shown and str(root) in shown
-    # the experiment's commit holds its metrics (git-tracked, cache: false), so exp show has numbers
+    # the experiment's commit holds its headline (git-tracked, cache: false), so exp show has numbers
     experiment = _find(json.loads(shown), lambda d: d.get("name") == "external")
-    scores = _find(experiment, lambda d: "metrics/eval.json" in d)["metrics/eval.json"]["data"]
+    scores = _find(experiment, lambda d: "metrics/headline.json" in d)["metrics/headline.json"]["data"]
     # the numbers are this experiment's: its test pairs are the cones' (3 objects), packed in the workspace
     manifest = json.loads((workdir / "data" / "shards" / "test" / "manifest.json").read_text())
     assert manifest["counts"]["objects"] == len(formats)
+    report = json.loads((workdir / "metrics" / "eval.json").read_text())
+    assert scores["test"]["mae"] == round(report["test"]["sacpose"]["mae_deg"], 2)
     for method in ("sacpose", "identity"):
-        assert scores["test"][method]["pairs"] == manifest["counts"]["pairs"] > 0
+        assert report["test"][method]["pairs"] == manifest["counts"]["pairs"] > 0
     breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
     assert list(breakdown["test"]["sacpose"]["per_category"]) == ["cone"]
-    assert scores["test"]["identity"]["mae_deg"] == pytest.approx(_mean_pair_angle(workdir / "data" / "shards" / "test"))
+    assert report["test"]["identity"]["mae_deg"] == pytest.approx(_mean_pair_angle(workdir / "data" / "shards" / "test"))
 
 
 def _mean_pair_angle(split_dir: Path) -> float:
@@ -245,8 +247,10 @@ def test_experiment_on_imported_views_release_renders(tiny_repo, tmp_path):
     assert views["rendered"] == sum(len(ids) for ids in exported.values()) == rendered["rendered"]
     assert views["rows"] == rendered["rows"]
     experiment = _find(json.loads(dvc(workdir, "exp", "show", "--json")), lambda d: d.get("name") == "zero123")
-    scores = _find(experiment, lambda d: "metrics/eval.json" in d)["metrics/eval.json"]["data"]
-    assert scores["test"]["sacpose"]["pairs"] == packed["pairs"]  # the same pairs as from the rendered views
+    scores = _find(experiment, lambda d: "metrics/headline.json" in d)["metrics/headline.json"]["data"]
+    report = json.loads((workdir / "metrics" / "eval.json").read_text())
+    assert scores["test"]["mae"] == round(report["test"]["sacpose"]["mae_deg"], 2)
+    assert report["test"]["sacpose"]["pairs"] == packed["pairs"]  # the same pairs as from the rendered views
 
 
 def _find(tree, match):

@@ -138,7 +138,7 @@ def scored(rendered, tmp_path_factory):
         patch.chdir(base)
         report = evaluate.run(params, evaluate.EvaluatePaths(
             shards=base / "data" / "shards", model=base / "sacpose.pt", metrics=base / "metrics" / "eval.json",
-            breakdown=base / "metrics" / "eval_breakdown.json", predictions=base / "metrics" / "predictions.parquet",
+            headline=base / "metrics" / "headline.json", breakdown=base / "metrics" / "eval_breakdown.json", predictions=base / "metrics" / "predictions.parquet",
             plots=base / "metrics" / "plots", eval_sets=base / "data" / "eval_sets"))
     return {**rendered, "base": base, "report": report, "model": model, "params": params,
             "eval": json.loads((base / "metrics" / "eval.json").read_text()),

@@ -195,6 +195,23 @@ def headline(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if k in ("pairs", "mae_deg", "median_deg") or k.startswith("acc")}
 
 
+def at_a_glance(report: dict) -> dict:
+    """What ``dvc metrics show`` prints: per section the model's mAE (Acc@30 on the unseen test pairs)
+    and its gain over ``canonical`` on the same pairs, so the table fits a terminal line."""
+    glance = {}
+    for section, methods in report.items():
+        model = methods.get(MODEL_NAME)
+        if not model or model.get("mae_deg") is None:
+            continue
+        glance[section] = {"mae": round(model["mae_deg"], 2)}
+        if section == "test":
+            glance[section]["acc30"] = round(model["acc30"], 4)
+        canonical = methods.get("canonical", {}).get("mae_deg")
+        if canonical is not None and section != "val":
+            glance[section]["gain"] = round(canonical - model["mae_deg"], 2)
+    return glance
+
+
 def evaluate_split(split_dir: Path, models: dict[str, SACPose], params: Params, device: torch.device,
                    baselines: Sequence[str] | None = None):
     dataset, dR_gt, methods = predict_methods(split_dir, models, params, device, baselines)

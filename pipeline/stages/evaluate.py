@@ -1,13 +1,14 @@
 """Stage ``evaluate``: the unseen-category scoreboard, model beside baselines on the same pairs.
 
     python -m pipeline.stages.evaluate [--params params.yaml] --shards data/shards --model models/sacpose.pt \
-        --metrics metrics/eval.json --breakdown metrics/eval_breakdown.json \
-        --predictions metrics/predictions.parquet --plots metrics/plots
+        --metrics metrics/eval.json --headline metrics/headline.json --breakdown metrics/eval_breakdown.json \
+        --predictions metrics/predictions.parquet --plots metrics/plots --eval-sets data/eval_sets
 
 (dvc.yaml's command names every path.) For ``test`` (unseen categories) and ``val`` (seen
 categories), for the model and every baseline in ``evaluate.baselines``: the headline numbers
-(pairs, mAE, median, Acc@15, Acc@30) in ``--metrics`` (``{split: {method: summary}}``, what
-``dvc metrics show`` prints; a further benchmark adds a section beside test and val); the
+(pairs, mAE, median, Acc@15, Acc@30) in ``--metrics`` (``{split: {method: summary}}``; a further
+benchmark adds a section beside test and val); the model's numbers at a glance in ``--headline``
+(what ``dvc metrics show`` prints: per section mAE and the gain over ``canonical``); the
 same per category and per ground-truth angle bin, and the pairs a baseline could not solve,
 in ``--breakdown`` (same layout, not a DVC metric); per-pair predictions in ``--predictions``;
 accuracy-vs-threshold and error-vs-angle plots under ``--plots`` (JSON for ``dvc plots``, PNG
@@ -29,7 +30,7 @@ from pipeline.cli import path_field, run_stage
 from pipeline.params import Params
 from sacpose.checkpoint import load_model
 from sacpose.training import resolve_device
-from pipeline.evaluation.scoring import MODEL_NAME, evaluate_split, headline, symmetry_breakdown
+from pipeline.evaluation.scoring import MODEL_NAME, at_a_glance, evaluate_split, headline, symmetry_breakdown
 
 log = logging.getLogger("pipeline.stages.evaluate")
 SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
@@ -41,7 +42,8 @@ class EvaluatePaths:
 
     shards: Path = path_field("packed splits: test/ and val/")
     model: Path = path_field("the trained model file")
-    metrics: Path = path_field("eval.json to write: the headline numbers (the DVC metrics)")
+    metrics: Path = path_field("eval.json to write: every method's numbers per section")
+    headline: Path = path_field("headline.json to write: the model's numbers at a glance (the DVC metrics)")
     breakdown: Path = path_field("per-category and per-angle-bin numbers to write (not a DVC metric)")
     predictions: Path = path_field("per-pair predictions (parquet) to write")
     plots: Path = path_field("folder for the dvc plots JSON and PNGs")
@@ -128,9 +130,10 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
         breakdown[section] = {method: {k: v for k, v in summary.items() if k not in report[section].get(method, {})}
                               for method, summary in methods.items()}
         rows += section_rows
-    for path in (paths.metrics, paths.breakdown, paths.predictions):
+    for path in (paths.metrics, paths.headline, paths.breakdown, paths.predictions):
         path.parent.mkdir(parents=True, exist_ok=True)
     paths.metrics.write_text(json.dumps(report, indent=1, sort_keys=False))
+    paths.headline.write_text(json.dumps(at_a_glance(report), indent=1))
     paths.breakdown.write_text(json.dumps(breakdown, indent=1, sort_keys=False))
     pq.write_table(pa.Table.from_pylist(rows, schema=PREDICTIONS_SCHEMA), paths.predictions)
     return report

@@ -1,14 +1,16 @@
 """Stage ``train``: SAC-Pose from the packed shards.
 
     python -m pipeline.stages.train [--params params.yaml] --shards data/shards --split data/split.json \
-        --model models/sacpose.pt --checkpoint models/checkpoints/last.pt --live dvclive
+        --model models/sacpose.pt --checkpoint models/checkpoints/last.pt --live dvclive \
+        --summary metrics/train.json
     torchrun --nproc_per_node=N -m pipeline.stages.train ...     # DistributedDataParallel
 
 (dvc.yaml's command names every path.) Reads ``SHARDS/train`` (and ``val`` for per-epoch
 validation), writes ``MODEL`` (weights, resolved params, split digest: the same code, params
 and data give the same bytes), ``MODEL``'s ``.provenance.json`` sidecar (the git commit; not
 hashed by DVC) and keeps ``CHECKPOINT``: a rerun after an interruption resumes from it. Logs
-every loss term, the learning rate and pairs/s with dvclive under ``LIVE``.
+every loss term, the learning rate and pairs/s with dvclive under ``LIVE``, and the last loss and
+epoch's mAE to ``SUMMARY`` (the DVC metrics of training).
 """
 from __future__ import annotations
 
@@ -44,11 +46,22 @@ class TrainPaths:
     model: Path = path_field("the model file to write (a DVC output)")
     checkpoint: Path = path_field("resumable checkpoint (deliberately no DVC output)")
     live: Path = path_field("dvclive folder")
+    summary: Path = path_field("train.json to write: a few training numbers (the DVC metrics)")
 
     @property
     def provenance(self) -> Path:
         """The model's provenance sidecar (git commit): beside the model, not hashed by DVC."""
         return self.model.with_name(self.model.stem + ".provenance.json")
+
+
+def training_summary(live_summary: dict) -> dict:
+    """What ``dvc metrics show`` prints of training (``fit.*``): the last logged loss and the last
+    epoch's mAE on its training and validation subsets (dvclive's metrics.json keeps every key)."""
+    fit = {"loss": live_summary.get("train", {}).get("loss")}
+    for split, key in (("train_eval", "train_mae"), ("val", "val_mae")):
+        if "mae_deg" in live_summary.get(split, {}):
+            fit[key] = live_summary[split]["mae_deg"]
+    return {"fit": {key: round(value, 3) if isinstance(value, float) else value for key, value in fit.items()}}
 
 
 def code_version() -> str:
@@ -147,6 +160,7 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
         write_atomic(paths.provenance, json.dumps({"code_version": code_version(), "split_digest": digest},
                                                   indent=1).encode())
         live.end()
+        write_atomic(paths.summary, json.dumps(training_summary(live.summary), indent=1).encode())
         log.info("wrote %s", paths.model)
     return model
 
