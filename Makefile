@@ -36,6 +36,7 @@ repro:
 	$(PY) -m scripts.scoreboard
 
 test: setup
+	@bash .ci/system-deps.sh --test
 	$(PY) -m pytest -q
 
 bench: setup

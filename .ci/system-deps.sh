@@ -3,11 +3,13 @@
 # pyrender needs EGL + Mesa's software rasteriser; bpy needs X11/GL client libraries even
 # headless (without EGL its Workbench engine segfaults instead of raising). The Ray and
 # multi-node tests run their clusters in a loopback-only network namespace: unshare
-# (util-linux) and ip (iproute2).
+# (util-linux) and ip (iproute2). With --test also Chromium: tests/test_offline_plots.py opens the
+# `dvc plots show` page in it, offline.
 set -euo pipefail
 packages=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
           libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxcb1 libsm6 libxxf86vm1
           util-linux iproute2)
+[ "${1:-}" = "--test" ] && packages+=(chromium)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
