@@ -13,7 +13,9 @@ vars:
       model: models/sacpose.pt
       checkpoint: models/checkpoints/last.pt
       live: dvclive
+      train_summary: metrics/train.json
       eval: metrics/eval.json
+      headline: metrics/headline.json
       eval_breakdown: metrics/eval_breakdown.json
       predictions: metrics/predictions.parquet
       plots: metrics/plots
@@ -166,7 +168,7 @@ stages:
   train:
     cmd: >-
       python -m pipeline.stages.train --shards ${paths.shards} --split ${paths.split} --model ${paths.model}
-      --checkpoint ${paths.checkpoint} --live ${paths.live}
+      --checkpoint ${paths.checkpoint} --live ${paths.live} --summary ${paths.train_summary}
     deps:
       - ${paths.shards}/train
       - ${paths.shards}/val
@@ -215,8 +217,9 @@ stages:
       # models/checkpoints/ (resume after an interruption, fingerprinted by params and data)
       # is deliberately no output: a persistent output would keep the run cache from
       # restoring this stage on another machine. Nor is the model's provenance sidecar.
+      - ${paths.live}/metrics.json  # every key dvclive logged; the metrics are the few below
     metrics:
-      - ${paths.live}/metrics.json:
+      - ${paths.train_summary}:
           cache: false
     plots:
       - ${paths.live}/plots:
@@ -272,6 +275,7 @@ stages:
   evaluate:
     cmd: >-
       python -m pipeline.stages.evaluate --shards ${paths.shards} --model ${paths.model} --metrics ${paths.eval}
+      --headline ${paths.headline}
       --breakdown ${paths.eval_breakdown} --predictions ${paths.predictions} --plots ${paths.plots}
       --eval-sets ${paths.eval_sets}
     deps:
@@ -332,13 +336,15 @@ stages:
       - train.device
     # cache: false outputs other than metrics and plots keep DVC from saving a stage to the run
     # cache, so metrics/plots (committed to git) is declared a plot and reports/ is cached.
-    # metrics: the headline numbers only, so `dvc metrics show` reads at a glance; the per-category
-    # and per-angle-bin numbers are a plain output beside the predictions.
+    # metrics: the model's numbers at a glance (headline.json), so `dvc metrics show` fits a
+    # terminal line; every method's numbers (eval.json) and the per-category and per-angle-bin
+    # ones are plain outputs beside the predictions.
     outs:
+      - ${paths.eval}
       - ${paths.predictions}
       - ${paths.eval_breakdown}
     metrics:
-      - ${paths.eval}:
+      - ${paths.headline}:
           cache: false
     plots:
       - ${paths.plots}:
@@ -379,19 +385,28 @@ stages:
     outs:
       - ${paths.reports}
 
+# The trained model as a DVC artifact: `dvc artifacts get <repo> sacpose --stage prod` fetches the
+# model of the version the retrain workflow promoted (GTO tags sacpose@vX.Y.Z and sacpose#prod#N).
+artifacts:
+  sacpose:
+    path: models/sacpose.pt
+    type: model
+    desc: SAC-Pose relative rotation model trained on the pipeline's mesh set
+    labels: [relative-pose, pytorch, "mesh-set:${meshes.source}"]
+
 plots:
   - "Unseen categories: accuracy vs threshold":
       template: linear
       x: threshold_deg
       y:
-        metrics/plots/accuracy_test.json: [sacpose, identity, sift]
+        metrics/plots/accuracy_test.json: [sacpose, identity, canonical, sift]
   - "Unseen categories: mean error vs ground-truth angle":
       template: linear
       x: gt_angle_deg
       y:
-        metrics/plots/error_vs_angle_test.json: [sacpose, identity, sift]
+        metrics/plots/error_vs_angle_test.json: [sacpose, identity, canonical, sift]
   - "Seen categories (val): accuracy vs threshold":
       template: linear
       x: threshold_deg
       y:
-        metrics/plots/accuracy_val.json: [sacpose, identity, sift]
+        metrics/plots/accuracy_val.json: [sacpose, identity, canonical]
