@@ -37,7 +37,7 @@ repro:
 
 test: setup
 	@bash .ci/system-deps.sh --test
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: setup
 	@mkdir -p metrics

@@ -1,6 +1,6 @@
 """Run one job of a GitHub Actions workflow on this machine, the way a hosted runner would.
 
-    python scripts/run_workflow.py --repo ORIGIN --workspace DIR --user NAME [--secrets FILE] ...
+    python .ci/run_workflow.py --repo ORIGIN --workspace DIR --user NAME [--secrets FILE] ...
 
 It reads the workflow YAML and executes the job's steps in order: every ``run:`` step as
 written, with the job's ``env``, ``${{ }}`` expressions and the simple ``if:`` conditions
@@ -17,6 +17,9 @@ are stood in for by what they do:
 - ``actions/cache``: a hard-linked copy of ``path`` from ``--cache-dir/KEY`` when the key is
   there; when it was not, the path is saved there after a successful job (its post step);
 - ``actions/upload-artifact``: a copy of the paths into ``--artifacts/NAME``.
+
+What the hosted image preinstalls (the ``gh`` CLI) comes from ``--tools``, a folder put on PATH
+after the setup-* folders; ``${{ github.token }}`` is the ``GITHUB_TOKEN`` secret, when given.
 
 Each run gets a fresh HOME, RUNNER_TEMP and DVC site cache, and ``GITHUB_STEP_SUMMARY``
 points at ``--summary``. Every step's output is streamed and written with its outcome and
@@ -66,6 +69,7 @@ class Runner:
     post_steps: list = field(default_factory=list)
     failed: bool = False
     default_branch: str = "main"
+    tools: Path | None = None  # programs the runner image has preinstalled (gh), after setup-* on PATH
 
     # --- expressions ---------------------------------------------------------------------
 
@@ -75,7 +79,7 @@ class Runner:
             return expr[1:-1].replace("''", "'")
         contexts = {"secrets": self.secrets, "env": self.env,
                     "runner": {"os": "Linux", "temp": str(self.temp)},
-                    "github": {"workspace": str(self.workspace),
+                    "github": {"workspace": str(self.workspace), "token": self.secrets.get("GITHUB_TOKEN", ""),
                                "event": {"repository": {"default_branch": self.default_branch}}}}
         call = re.match(r"^hashFiles\((.*)\)$", expr)
         if call:
@@ -131,7 +135,7 @@ class Runner:
         return self.workspace.parent / "_home"
 
     def base_env(self) -> dict:
-        path = os.pathsep.join([*self.path_prefix, SECURE_PATH])
+        path = os.pathsep.join([*self.path_prefix, *([str(self.tools)] if self.tools else []), SECURE_PATH])
         env = {"PATH": path, "HOME": str(self.home), "USER": self.user.pw_name, "LANG": "C.UTF-8",
                "CI": "true", "GITHUB_ACTIONS": "true", "GITHUB_WORKSPACE": str(self.workspace),
                "GITHUB_STEP_SUMMARY": str(self.summary), "RUNNER_OS": "Linux", "RUNNER_TEMP": str(self.temp),
@@ -320,6 +324,8 @@ def main(argv=None) -> int:
     parser.add_argument("--tool-cache", type=Path, required=True)
     parser.add_argument("--cache-dir", type=Path, required=True, help="where actions/cache keeps its entries")
     parser.add_argument("--artifacts", type=Path, required=True)
+    parser.add_argument("--tools", type=Path, default=None,
+                        help="folder of programs the hosted image preinstalls (e.g. a gh stand-in), put on PATH")
     parser.add_argument("--until", default=None, help="stop after the step of this name (post steps still run)")
     parser.add_argument("--report", type=Path, default=None, help="JSON: every step's outcome, time and log")
     args = parser.parse_args(argv)
@@ -331,7 +337,7 @@ def main(argv=None) -> int:
         parser.error("--user must not be root")
     runner = Runner(args.repo, args.workspace.resolve(), user, read_secrets(args.secrets), args.summary.resolve(),
                     args.tool_cache.resolve(), args.cache_dir.resolve(), args.artifacts.resolve(),
-                    default_branch=default_branch(args.repo))
+                    default_branch=default_branch(args.repo), tools=args.tools.resolve() if args.tools else None)
     fresh_dirs(runner)
     show = subprocess.run(["git", "-c", "safe.directory=*", "-C", args.repo, "show", f"HEAD:{args.workflow}"],
                           capture_output=True, text=True, check=True)

@@ -11,6 +11,9 @@ jobs:
   retrain:
     runs-on: ubuntu-latest
     timeout-minutes: 120
+    permissions:
+      contents: write        # push the retrain/<date> branch and the version tags
+      pull-requests: write   # open the pull request
     env:
       # A DVC remote from repository secrets, e.g. s3://bucket/sacpose. Unset: no shared cache.
       DVC_REMOTE_URL: ${{ secrets.DVC_REMOTE_URL }}
@@ -81,6 +84,14 @@ jobs:
           } >> "$GITHUB_STEP_SUMMARY"
       - name: Regression gate
         run: PATH="$PWD/.venv/bin:$PATH" python -m pipeline.stages.gate
+      # Only a model that passed the gate and is in the remote ships: a branch with dvc.lock and
+      # metrics/, the GTO tags sacpose@vX.Y.Z and sacpose#prod#N, and a pull request (gh, which
+      # GitHub's runners have). Nothing changed since main or the last version: nothing is pushed.
+      - name: Ship the model
+        if: env.DVC_REMOTE_URL != ''
+        env:
+          GH_TOKEN: ${{ github.token }}
+        run: PATH="$PWD/.venv/bin:$PATH" python .ci/ship_model.py --base "${{ github.event.repository.default_branch }}"
       - uses: actions/upload-artifact@v4
         if: always()
         with:
