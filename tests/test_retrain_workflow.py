@@ -48,7 +48,7 @@ def runs():
                              timeout=2400)
         assert ran.returncode == 0, ran.stdout[-3000:] + ran.stderr[-3000:]
         results = json.loads((root / "results.json").read_text())
-        yield results["interfaces"], {run["name"]: run for run in results["runs"]}
+        yield results["interfaces"], {run["name"]: run for run in results["runs"]}, results
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -66,13 +66,13 @@ def restored(run: dict) -> list[str]:
 
 
 def test_runs_with_loopback_alone(runs):
-    interfaces, _ = runs
+    interfaces, _, _ = runs
     names = re.findall(r"^\d+: ([\w@.-]+):", interfaces, flags=re.M)
     assert names == ["lo"]
 
 
 def test_first_run_computes_everything_and_pushes(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     first = by_name["first"]
     assert first["exit"] == 0, first["output"][-3000:]
     assert step(first, "uses actions/cache@v4")["log"].startswith("cache hit")  # the venv of the prepare phase
@@ -83,7 +83,7 @@ def test_first_run_computes_everything_and_pushes(runs):
 
 
 def test_second_machine_restores_every_stage_from_the_run_cache(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     first, second = by_name["first"], by_name["second"]
     assert second["exit"] == 0, second["output"][-3000:]
     assert executed(second) == [] and restored(second) == STAGES
@@ -96,7 +96,7 @@ def test_second_machine_restores_every_stage_from_the_run_cache(runs):
 
 
 def test_learning_rate_change_reruns_train_evaluate_report_only(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     run = by_name["lr"]
     assert run["exit"] == 0, run["output"][-3000:]
     assert executed(run) == ["train", "evaluate", "report"]
@@ -104,7 +104,7 @@ def test_learning_rate_change_reruns_train_evaluate_report_only(runs):
 
 
 def test_a_mesh_added_to_the_tracked_set_reruns_meshes_and_what_follows(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     run = by_name["mesh"]
     assert run["exit"] == 0, run["output"][-3000:]
     assert executed(run) == [s for s in STAGES if s != "eval_sets"]  # the extra sets do not read the main one
@@ -112,7 +112,7 @@ def test_a_mesh_added_to_the_tracked_set_reruns_meshes_and_what_follows(runs):
 
 
 def test_a_baseline_out_of_reach_fails_the_job_with_the_gate_message(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     run = by_name["gate"]
     assert run["exit"] == 1 and run["report"]["result"] == "failure"
     gate = step(run, "Regression gate")
@@ -124,18 +124,18 @@ def test_a_baseline_out_of_reach_fails_the_job_with_the_gate_message(runs):
 
 
 def test_the_summary_holds_the_metrics_diff_table(runs):
-    _, by_name = runs
+    _, by_name, _ = runs
     summary = by_name["lr"]["summary"]
     assert "## dvc metrics diff (vs main)" in summary
     table = summary.split("## dvc metrics diff (vs main)")[1].split("## Scoreboard")[0]
     header = next(line for line in table.splitlines() if line.startswith("|"))
     assert re.match(r"\|\s*Path\s*\|\s*Metric\s*\|\s*origin/main\s*\|\s*workspace\s*\|\s*Change\s*\|", header), header
-    assert re.search(r"\|\s*metrics/eval\.json\s*\|\s*test\.sacpose\.mae_deg\s*\|", table)
+    assert re.search(r"\|\s*metrics/headline\.json\s*\|\s*test\.mae\s*\|", table)
 
 
 @pytest.mark.parametrize("name", ["wrong-credentials", "unreachable"])
 def test_an_unusable_remote_fails_in_one_line_without_retraining(runs, name):
-    _, by_name = runs
+    _, by_name, _ = runs
     run = by_name[name]
     assert run["exit"] == 1
     pull = step(run, "Pull the data and the run cache")
@@ -143,3 +143,78 @@ def test_an_unusable_remote_fails_in_one_line_without_retraining(runs, name):
     lines = pull["log"].strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("::error::DVC remote s3://") and "ERROR" in lines[0], lines
     assert step(run, "Reproduce")["outcome"] == "skipped"
+
+
+# --- shipping: branch, GTO tags, pull request, dvc artifacts get ---------------------------------
+
+def shipped(before: dict, after: dict) -> dict:
+    """The refs a run added to the bare repository."""
+    return {name: commit for name, commit in after.items() if before.get(name) != commit}
+
+
+def git_show(bare: str, spec: str) -> str:
+    return subprocess.run(["git", "-c", "safe.directory=*", "-C", bare, "show", spec], capture_output=True, text=True,
+                          check=True).stdout
+
+
+def model_sha256(run: dict) -> str:
+    return re.search(r"model sha256 ([0-9a-f]{64})", step(run, "Ship the model")["log"]).group(1)
+
+
+def test_a_passing_run_ships_a_branch_with_its_lock_and_the_version_tags(runs):
+    _, by_name, results = runs
+    first = by_name["first"]
+    added = shipped({}, first["refs"])
+    branch = next(name for name in added if name.startswith("refs/heads/retrain/"))
+    assert re.fullmatch(r"refs/heads/retrain/\d{4}-\d{2}-\d{2}", branch)
+    assert added["refs/tags/sacpose@v1.0.0"] == added["refs/tags/sacpose#prod#1"] == added[branch]
+    lock = git_show(results["bare"], f"{branch.removeprefix('refs/heads/')}:dvc.lock")
+    assert lock == (Path(first["artifacts"]) / "metrics" / "dvc.lock").read_text()  # the run's own dvc.lock
+    assert "test" in json.loads(git_show(results["bare"], f"{added[branch]}:metrics/headline.json"))
+    assert set(added) == {"refs/heads/main", branch, "refs/tags/sacpose@v1.0.0", "refs/tags/sacpose#prod#1"}
+
+
+def test_the_pull_request_has_the_metrics_diff_and_the_scoreboard(runs):
+    _, by_name, results = runs
+    first_call = results["gh_calls"][0]
+    args = first_call["args"]
+    assert args[:2] == ["pr", "create"] and first_call["gh_token_set"]
+    assert args[args.index("--base") + 1] == "main"
+    assert args[args.index("--head") + 1].startswith("retrain/")
+    body = first_call["body"]
+    assert "## dvc metrics diff (vs main)" in body and "## Scoreboard" in body
+    assert re.search(r"\|\s*metrics/headline\.json\s*\|\s*test\.mae\s*\|", body)
+    assert "sacpose@v1.0.0" in body or "v1.0.0" in body
+    assert len(results["gh_calls"]) == 3  # first, lr and mesh changed the model; second and gate did not ship
+
+
+def test_nothing_is_shipped_when_nothing_changed_or_the_gate_fails(runs):
+    _, by_name, _ = runs
+    assert shipped(by_name["first"]["refs"], by_name["second"]["refs"]) == {}
+    assert "nothing to ship" in step(by_name["second"], "Ship the model")["log"]
+    assert shipped(by_name["mesh"]["refs"], by_name["gate"]["refs"]) == {"refs/heads/main": by_name["gate"]["refs"]["refs/heads/main"]}
+    assert step(by_name["gate"], "Ship the model")["outcome"] == "skipped"
+    later = shipped(by_name["second"]["refs"], by_name["lr"]["refs"])
+    assert "refs/tags/sacpose@v1.1.0" in later and "refs/tags/sacpose#prod#2" in later
+    assert any(re.fullmatch(r"refs/heads/retrain/\d{4}-\d{2}-\d{2}-2", name) for name in later)
+
+
+def test_dvc_artifacts_get_returns_the_models_the_runs_trained(runs):
+    _, by_name, results = runs
+    prod, first = results["fetched"]["prod"], results["fetched"]["v1.0.0"]
+    assert prod["exit"] == 0 and first["exit"] == 0, prod["output"][-2000:] + first["output"][-2000:]
+    assert prod["sha256"] == model_sha256(by_name["mesh"])  # prod: the last version shipped
+    assert first["sha256"] == model_sha256(by_name["first"])
+    assert prod["sha256"] != first["sha256"]
+    print(f"dvc artifacts get: prod {prod['sha256'][:16]} in {prod['seconds']} s, v1.0.0 {first['sha256'][:16]}")
+
+
+def test_the_registry_says_which_version_is_in_prod_and_its_metrics(runs):
+    _, _, results = runs
+    registry = results["registry"]
+    assert registry["exit"] == 0, registry["output"]
+    lines = registry["output"].splitlines()
+    assert lines[0].startswith("sacpose in prod: v1.2.0 (tag sacpose#prod#3")
+    assert "gate passed" in lines[1]
+    assert re.search(r"metrics: .*test\.mae [\d.]+", registry["output"])
+    assert lines[-1] == "versions: v1.2.0 (prod), v1.1.0, v1.0.0"
