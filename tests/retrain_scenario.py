@@ -89,6 +89,8 @@ def commit(team: Path, message: str) -> None:
     sh(GIT + ["add", "-A"], cwd=team)
     sh(GIT + ["commit", "-qm", message], cwd=team)
     sh(GIT + ["push", "-q", "origin", "main"], cwd=team)
+    runner = pwd.getpwnam(USER)  # the objects root's push wrote: back to the repository's owner, as on GitHub
+    sh(["chown", "-R", f"{runner.pw_uid}:{runner.pw_gid}", str(team.parent / "origin.git")])
 
 
 def make_mesh(path: Path, category: str, index: int) -> None:
@@ -125,8 +127,7 @@ def make_origin(root: Path, user: pwd.struct_passwd) -> None:
     dvc(team, "add", "-q", MESH_SET)
     sh(GIT + ["init", "-q", "--bare", "-b", "main", str(origin)])
     sh(GIT + ["remote", "add", "origin", str(origin)], cwd=team)
-    commit(team, "tiny retrain config and the team's mesh set")
-    sh(["chown", "-R", f"{user.pw_uid}:{user.pw_gid}", str(origin)])  # GitHub's: the job pushes to it
+    commit(team, "tiny retrain config and the team's mesh set")  # and hands origin.git to the runner user
     tools = root / "runner" / "tools"  # what the hosted image preinstalls: gh
     tools.mkdir(parents=True)
     (tools / "gh").write_text(GH_STUB % (root / "runner" / "gh-calls.jsonl"))
@@ -244,9 +245,11 @@ def fetch_model(root: Path, endpoint: str, credentials: dict, name: str, *select
     config = where / "remote.conf"
     config.write_text(f"[core]\n    remote = team\n['remote \"team\"']\n    url = {REMOTE}\n"
                       f"    endpointurl = {endpoint}\n    region = us-east-1\n")
-    trust = where / "gitconfig"  # the bare repository is the runner user's
-    trust.write_text("[safe]\n\tdirectory = *\n")
-    env = {**os.environ, **credentials, "AWS_EC2_METADATA_DISABLED": "true", "GIT_CONFIG_GLOBAL": str(trust)}
+    # the bare repository is the runner user's: trust it in the consumer's home (libgit2, which DVC
+    # clones with, reads ~/.gitconfig, not GIT_CONFIG_GLOBAL)
+    (where / ".gitconfig").write_text("[safe]\n\tdirectory = *\n")
+    env = {**os.environ, **credentials, "AWS_EC2_METADATA_DISABLED": "true", "HOME": str(where)}
+    env.pop("GIT_CONFIG_GLOBAL", None)
     start = time.monotonic()
     result = subprocess.run([sys.executable, "-m", "dvc", "artifacts", "get", str(root / "origin.git"), "sacpose",
                              *selector, "--config", str(config), "-o", "sacpose.pt"], cwd=where, env=env,
@@ -258,6 +261,10 @@ def fetch_model(root: Path, endpoint: str, credentials: dict, name: str, *select
 
 def scenario(root: Path) -> None:
     team = root / "team"
+    # the team's pushes run receive-pack in the runner user's bare repository, which -c does not reach
+    trust = root / "team.gitconfig"
+    trust.write_text("[safe]\n\tdirectory = *\n")
+    os.environ["GIT_CONFIG_GLOBAL"] = str(trust)
     server, endpoint = start_s3(root)
     try:
         credentials = team_credentials(endpoint)
@@ -286,7 +293,7 @@ def scenario(root: Path) -> None:
         server.wait(timeout=30)
     registry = subprocess.run([sys.executable, "-m", "scripts.model_registry", "--repo", str(root / "origin.git")],
                               cwd=ROOT, capture_output=True, text=True,
-                              env={**os.environ, "GIT_CONFIG_GLOBAL": str(root / "consumer" / "prod" / "gitconfig")})
+                              env={**os.environ, "GIT_CONFIG_GLOBAL": str(root / "team.gitconfig")})
     gh_calls = [json.loads(line) for line in (root / "runner" / "gh-calls.jsonl").read_text().splitlines()]
     interfaces = sh(["ip", "-o", "link", "show"])
     (root / "results.json").write_text(json.dumps({

@@ -3,7 +3,6 @@ and headless Chromium, in a network namespace with loopback alone, draws the cur
 
 DVC's own page (the control) loads Vega from a CDN: in the same namespace it stays blank.
 """
-import json
 import os
 import re
 import shutil

@@ -50,7 +50,8 @@ def runs():
         results = json.loads((root / "results.json").read_text())
         yield results["interfaces"], {run["name"]: run for run in results["runs"]}, results
     finally:
-        shutil.rmtree(root, ignore_errors=True)
+        if not os.environ.get("SACPOSE_KEEP_SCENARIO"):  # set: the runs' folders stay for a post-mortem
+            shutil.rmtree(root, ignore_errors=True)
 
 
 def step(run: dict, name: str) -> dict:
