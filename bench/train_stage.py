@@ -38,7 +38,8 @@ def run_stage(shards: Path, split: Path, work: Path, train: dict) -> float:
     env = {k: v for k, v in os.environ.items() if k != "WORLD_SIZE"}
     command = [sys.executable, "-m", "pipeline.stages.train", "--params", str(work / "params.yaml"),
                "--shards", str(work / "shards"), "--split", str(split.resolve()), "--model", str(work / "m.pt"),
-               "--checkpoint", str(work / "ck" / "last.pt"), "--live", str(work / "live")]
+               "--checkpoint", str(work / "ck" / "last.pt"), "--live", str(work / "live"),
+               "--summary", str(work / "train.json")]
     subprocess.run(command, cwd=ROOT, env=env, check=True, stdout=subprocess.DEVNULL)
     rows = (work / "live" / "plots" / "metrics" / "train" / "pairs_per_s.tsv").read_text().split("\n")[1:]
     return float([r for r in rows if r][-1].split("\t")[1])

@@ -17,8 +17,6 @@ train:
   augment_residual_turn_deg: 180.0
   augment_colour_p: 0.0
   augment_colour_strength: 0.3
-  augment_mirror_p: 0.0
-  ema_decay: 0.0
   device: auto
   amp: false
   compile: auto
@@ -58,15 +56,9 @@ model:
   points: match
   match_grid: 8
   fine_depth: 2
-  refine_grid: 0
-  refine_dim: 64
-  refine_window: 4
   cross_rope: true
   cell_position: true
   match_tau: 0.05
-  matcher: dual_softmax
-  sinkhorn_iters: 10
-  match_context: false
   pe_freqs: 6
   test_time_views: mirror_swap
   triangulate_iters: 2
