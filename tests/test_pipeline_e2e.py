@@ -128,7 +128,8 @@ def test_repro_runs_every_stage_and_writes_the_scoreboard(tiny_repo):
             if method == "identity":  # predicting no rotation errs by the ground-truth angle itself
                 assert np.allclose(errors, gt_angles, atol=1e-6)
 
-    assert "sacpose" in dvc(workdir, "metrics", "show")
+    shown = dvc(workdir, "metrics", "show")  # the headline: the model's numbers at a glance
+    assert "test.mae" in shown and f"{round(report['test']['sacpose']['mae_deg'], 2):g}" in shown
 
 
 def test_report_page_shows_existing_images_and_the_metrics(tiny_repo):
