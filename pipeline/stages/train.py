@@ -160,6 +160,7 @@ def run(params: Params, paths: TrainPaths) -> SACPose:
         write_atomic(paths.provenance, json.dumps({"code_version": code_version(), "split_digest": digest},
                                                   indent=1).encode())
         live.end()
+        paths.summary.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(paths.summary, json.dumps(training_summary(live.summary), indent=1).encode())
         log.info("wrote %s", paths.model)
     return model
