@@ -9,11 +9,23 @@ set -euo pipefail
 packages=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
           libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxcb1 libsm6 libxxf86vm1
           util-linux iproute2)
-[ "${1:-}" = "--test" ] && packages+=(chromium)
+test_packages=()
+[ "${1:-}" = "--test" ] && test_packages=(chromium)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
+if [ "$(id -u)" -ne 0 ]; then
+  # the browser test needs root for its network namespace and skips without it: no need to fail here
+  for p in "${test_packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" ||
+      echo "note: $p is not installed (tests/test_offline_plots.py needs it, and root)" >&2
+  done
+else
+  for p in "${test_packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+fi
 [ ${#missing[@]} -eq 0 ] && exit 0
 echo "installing system packages: ${missing[*]}"
 if [ "$(id -u)" -ne 0 ]; then
