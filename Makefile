@@ -25,7 +25,7 @@ setup: $(STAMP)
 $(STAMP):
 	@bash .ci/system-deps.sh
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c constraints.txt -e "$(PACKAGE)"
+	bash .ci/install-venv.sh $(VENV) "$(PACKAGE)"
 	@rm -f $(VENV)/.installed*
 	@touch $@
 
@@ -37,7 +37,7 @@ repro:
 
 test: setup
 	@bash .ci/system-deps.sh --test
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 bench: setup
 	@mkdir -p metrics

@@ -255,12 +255,13 @@ def tick_into(steps, name, start):
     return now
 
 
-def prepare_data(views: Path, work: Path) -> tuple[Path, str]:
+def prepare_data(views: Path, work: Path, synthetic_objects: int = 48) -> tuple[Path, str]:
     source_kind = "render output " + str(views)
     if not (views / "manifest.json").is_file():
         from tests.synthetic_views import write_views
         views = work / "views"
-        objects = {f"{c}_{i:04d}": c for c in ("a", "b", "c", "d", "e", "f") for i in range(8)}
+        per_category = max(2, synthetic_objects // 6)  # two at least: the split holds some out of each
+        objects = {f"{c}_{i:04d}": c for c in ("a", "b", "c", "d", "e", "f") for i in range(per_category)}
         write_views(views, objects, n_views=12, size=256)
         source_kind = "synthetic 256 px views (no render output found)"
     source = ViewSource.open(views)
@@ -282,6 +283,8 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--breakdown-samples", type=int, default=300)
+    parser.add_argument("--synthetic-objects", type=int, default=48,
+                        help="objects of the synthetic views made when --views holds no render output")
     parser.add_argument("--out", type=Path, default=Path("metrics/bench_loader.json"))
     args = parser.parse_args(argv)
     # One thread per process for every source: workers get one from the DataLoader anyway, and in
@@ -293,7 +296,7 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     work = Path(tempfile.mkdtemp(prefix="bench_loader_"))
     try:
-        views, source_kind = prepare_data(args.views, work)
+        views, source_kind = prepare_data(args.views, work, args.synthetic_objects)
         split_dir = work / "shards" / "train"
         datasets = {"shards": TimedShards(split_dir, args.size, seed=0)}
         datasets["shards"].view_key = view_keys(datasets["shards"])

@@ -80,7 +80,9 @@ def main(argv=None) -> int:
                      "baseline": "pyrender render pool at the same size", "sizes": {}}
     with tempfile.TemporaryDirectory(prefix="bench-views-release-") as tmp:
         scratch = Path(tmp)
-        mesh_rows = build_index(MeshesConfig(objects_per_category=per_category), scratch / "meshes").to_pylist()
+        # the twelve categories alone: their objects, not the training assemblies
+        mesh_rows = build_index(MeshesConfig(objects_per_category=per_category, assemblies=0),
+                                scratch / "meshes").to_pylist()
         mesh_rows = sorted(mesh_rows, key=lambda r: r["object_id"])[:: max(1, len(mesh_rows) // args.objects)]
         mesh_rows = mesh_rows[:args.objects]
         for size in args.sizes:

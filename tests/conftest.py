@@ -12,3 +12,22 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 @pytest.fixture
 def repo_root() -> Path:
     return ROOT
+
+
+# Under pytest-xdist (make test: one worker per core) each worker gets its share of the cores, so
+# torch's threads in the workers and in the stages they start do not oversubscribe them.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    _threads = str(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_name, _threads)
+
+# The modules that take minutes, first: `--dist loadfile` hands files out in collection order, so
+# these start at once on different workers instead of one of them ending the run alone.
+LONG_MODULES = ("test_retrain_workflow.py", "test_pipeline_e2e.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        name = item.path.name
+        return LONG_MODULES.index(name) if name in LONG_MODULES else len(LONG_MODULES)
+    items.sort(key=rank)  # stable: the rest keep their order

@@ -67,6 +67,7 @@ print("https://github.example/team/sacpose/pull/1")
 TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
                 "split": {"test_categories": ["cone"], "val_fraction": 0.5},
                 "train": {**TINY["train"], "epochs": 100, "max_steps": 0}}
+RETRAIN_EPOCHS = 20  # the later runs' trainings (the lr and mesh runs)
 # a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
 BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
 BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,
@@ -232,9 +233,9 @@ def team_push(team: Path, credentials: dict) -> None:
     dvc(team, "push", f"{MESH_SET}.dvc", env={**credentials, "AWS_EC2_METADATA_DISABLED": "true"})
 
 
-def set_lr(team: Path, lr: float) -> None:
+def set_train(team: Path, **values) -> None:
     params = yaml.safe_load((team / "params.yaml").read_text())
-    params["train"]["lr"] = lr
+    params["train"].update(values)
     (team / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
 
 
@@ -273,8 +274,9 @@ def scenario(root: Path) -> None:
         secrets = {"DVC_REMOTE_URL": REMOTE, "DVC_REMOTE_ENDPOINT_URL": endpoint, "AWS_DEFAULT_REGION": "us-east-1",
                    "GITHUB_TOKEN": "ghs_stand-in", **credentials}
         runs = [run_job(root, "first", secrets), run_job(root, "second", secrets)]
-        set_lr(team, 0.01)
-        commit(team, "train.lr: 0.01")
+        # fewer epochs from here: only the first run's training must outweigh a restore
+        set_train(team, lr=0.01, epochs=RETRAIN_EPOCHS)
+        commit(team, f"train.lr: 0.01, train.epochs: {RETRAIN_EPOCHS}")
         runs.append(run_job(root, "lr", secrets))
         make_mesh(team / MESH_SET / "box" / "box2.ply", "box", 2)
         dvc(team, "add", "-q", MESH_SET)

@@ -318,16 +318,21 @@ def _set(workdir: Path, section: str, key: str, value) -> None:
 
 
 def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
-    """Last in the module: it changes the workspace."""
+    """Last in the module: it changes the workspace. Which stages a params change reruns is DVC's
+    decision from dvc.yaml's params lists, which `repro --dry` shows without running them (the
+    runs themselves are the experiments' above); a code change whose outputs come out the same is
+    run for real, to see DVC stop where they do."""
     workdir, _ = tiny_repo
-    _set(workdir, "train", "lr", 0.01)
-    assert ran_stages(dvc(workdir, "repro")) == ["train", "evaluate", "report"]
-    _set(workdir, "split", "seed", 7)
-    # render reads the split (it renders only the split's objects): here every object is in one,
-    # all rendered already, so it renders nothing and its output stays the same
-    assert ran_stages(dvc(workdir, "repro")) == ["split", "render", "pack", "train", "evaluate", "report"]
-    _set(workdir, "evaluate", "angle_bin_deg", 30.0)
-    assert ran_stages(dvc(workdir, "repro")) == ["evaluate", "report"]
+    params_text = (workdir / "params.yaml").read_text()
+    for section, key, value, expected in [
+            ("train", "lr", 0.01, ["train", "evaluate", "report"]),
+            # render reads the split (it renders only the split's objects)
+            ("split", "seed", 7, ["split", "render", "pack", "train", "evaluate", "report"]),
+            ("evaluate", "angle_bin_deg", 30.0, ["evaluate", "report"])]:
+        _set(workdir, section, key, value)
+        assert ran_stages(dvc(workdir, "repro", "--dry")) == expected, (section, key)
+        (workdir / "params.yaml").write_text(params_text)
+    assert ran_stages(dvc(workdir, "repro", "--dry")) == []
     with (workdir / "render" / "camera.py").open("a") as handle:
         handle.write("\n# a change to the render library\n")
     # render reruns, and meshes (views_release, which it can run, reads render.camera) and eval_sets;
