@@ -1,15 +1,17 @@
-"""python -m research {train,plot,profile} ...: the research probes behind docs/probes.md.
+"""python -m research {train,plot,profile,confidence} ...: the research probes behind docs/probes.md.
 
     train    train params.yaml (with -S overrides) for some steps, scoring fixed subsets: a learning curve
     plot     learning curves of several probes side by side
     profile  where a training step's time goes (loader, forward, backward, optimiser; top operators)
+    confidence  which per-pair signals predict the error (logistic fits on validation, AUROC per set)
 """
 from __future__ import annotations
 
 import importlib
 import sys
 
-COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile"}
+COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile",
+            "confidence": "research.confidence_probe"}
 
 
 def main(argv: list[str] | None = None) -> int:
