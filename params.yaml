@@ -14,12 +14,12 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
     vessel: 0  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs
     solid: 0  # superquadrics: rounded boxes, cushions, capsules
   appearance:  # weights of the procedural objects' appearance modes, one drawn per object
-    parts: 1.0  # each part its own palette colour, with two gradients and stripes
-    single: 0.0  # one palette colour for the object, gradients and stripes kept
-    plain: 0.0  # one flat material colour (white, grey, black, wood, metal, plastic)
-    two_tone: 0.0  # a body material and an accent material on other parts
-    textured: 0.0  # a material under smooth noise, a printed band half the time
-  appearance_categories: []  # categories that draw from appearance (the rest keep parts); [] = all
+    parts: 0.5  # each part its own palette colour, with two gradients and stripes
+    single: 0.1  # one palette colour for the object, gradients and stripes kept
+    plain: 0.2  # one flat material colour (white, grey, black, wood, metal, plastic)
+    two_tone: 0.1  # a body material and an accent material on other parts
+    textured: 0.1  # a material under smooth noise, a printed band half the time
+  appearance_categories: [assembly]  # categories that draw from appearance (the rest keep parts); [] = all
   categories: []  # procedural categories to build (LVIS categories with lvis_annotations); [] = all
   max_file_mb: 256.0  # mesh files above this size (MB) are rejected unread
   max_faces: 2000000  # meshes with more faces are rejected
@@ -133,7 +133,7 @@ loss:
 
 train:
   seed: 0  # seed of the weights, the sample order and the augmentations
-  epochs: 3  # passes over the training pairs
+  epochs: 4  # passes over the training pairs
   batch_size: 16  # pairs per step per process
   optimizer: adamw  # adamw | adam
   lr: 0.001  # peak learning rate

@@ -1,6 +1,6 @@
 train:
   seed: 0
-  epochs: 3
+  epochs: 4
   batch_size: 16
   optimizer: adamw
   lr: 0.001
