@@ -35,9 +35,13 @@ repro:
 	$(VENV)/bin/dvc repro
 	$(PY) -m scripts.scoreboard
 
+# One test process per core and one more: the long end-to-end modules wait on their subprocesses' I/O
+# (git, the S3 server, Ray's start) and would leave a core idle; each file runs in one process.
+TEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
+
 test: setup
 	@bash .ci/system-deps.sh --test
-	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 bench: setup
 	@mkdir -p metrics

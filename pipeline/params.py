@@ -73,12 +73,13 @@ class MeshesConfig:
     assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     # Object-like families (train only, like the assemblies), built when `categories` is empty or names them.
     shape_families: ShapeFamilies = ShapeFamilies()
-    # How the procedural objects are coloured: weights of the appearance modes, drawn per object.
-    appearance: AppearanceWeights = AppearanceWeights()
+    # How the procedural objects are coloured: weights of the appearance modes, drawn per object
+    # (the default: half of them in object-like looks; docs/probes.md, twenty-first stop).
+    appearance: AppearanceWeights = AppearanceWeights(parts=0.5, single=0.1, plain=0.2, two_tone=0.1, textured=0.1)
     # Categories whose objects draw their appearance from `appearance`; the others keep `parts`.
     # Empty: every category. [assembly] re-colours the training assemblies and leaves the seen and
     # unseen categories' objects (validation, test) exactly as they were.
-    appearance_categories: tuple[str, ...] = ()
+    appearance_categories: tuple[str, ...] = ("assembly",)
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).

@@ -191,7 +191,7 @@ class TrainConfig:
     """Optimisation settings of the train stage (the ``train:`` section of params.yaml)."""
 
     seed: int = field(default=0, metadata={"min": 0})
-    epochs: int = field(default=3, metadata={"min": 1, "max": 100_000})
+    epochs: int = field(default=4, metadata={"min": 1, "max": 100_000})
     batch_size: int = field(default=16, metadata={"min": 1, "help": "pairs per step per process"})
     optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = field(default=1e-3, metadata={"min": 0.0, "max": 1.0})

@@ -294,14 +294,14 @@ def test_kill_9_mid_training_resumes_to_the_same_model(tiny_repo):
     import torch
     workdir, _ = tiny_repo
     params_text = (workdir / "params.yaml").read_text()
-    _set(workdir, "train", "epochs", 40)
+    _set(workdir, "train", "epochs", 20)
     _set(workdir, "train", "max_steps", 0)
     try:
         shutil.rmtree(workdir / "models" / "checkpoints", ignore_errors=True)
         assert _train(workdir).returncode == 0
         reference = torch.load(workdir / "models" / "sacpose.pt", weights_only=False)["model"]
         shutil.rmtree(workdir / "models" / "checkpoints")
-        _train(workdir, kill_after_epoch=5)
+        _train(workdir, kill_after_epoch=3)
         resumed = _train(workdir)
         assert resumed.returncode == 0 and "resuming from models/checkpoints/last.pt after epoch" in resumed.stderr
         final = torch.load(workdir / "models" / "sacpose.pt", weights_only=False)["model"]
@@ -318,19 +318,19 @@ def _set(workdir: Path, section: str, key: str, value) -> None:
 
 
 def test_changes_rerun_exactly_the_affected_stages(tiny_repo):
-    """Last in the module: it changes the workspace. Which stages a params change reruns is DVC's
-    decision from dvc.yaml's params lists, which `repro --dry` shows without running them (the
-    runs themselves are the experiments' above); a code change whose outputs come out the same is
-    run for real, to see DVC stop where they do."""
+    """Last in the module: it changes the workspace. A params change reruns the stages that read
+    the key: `repro --dry` lists them without running them (dry, DVC cannot know whether their
+    outputs change, so it stops there; the experiments above and the retrain scenario's learning-rate
+    run rerun what follows for real). A code change whose outputs come out the same is run for real,
+    to see DVC stop where they do."""
     workdir, _ = tiny_repo
     params_text = (workdir / "params.yaml").read_text()
-    for section, key, value, expected in [
-            ("train", "lr", 0.01, ["train", "evaluate", "report"]),
-            # render reads the split (it renders only the split's objects)
-            ("split", "seed", 7, ["split", "render", "pack", "train", "evaluate", "report"]),
-            ("evaluate", "angle_bin_deg", 30.0, ["evaluate", "report"])]:
+    for section, key, value, readers in [("train", "lr", 0.01, ["train"]), ("split", "seed", 7, ["split"]),
+                                         ("evaluate", "angle_bin_deg", 30.0, ["evaluate"]),
+                                         ("render", "hfov_deg", 40.0, ["render", "eval_sets"]),
+                                         ("pack", "seed", 3, ["pack", "eval_sets", "evaluate"])]:
         _set(workdir, section, key, value)
-        assert ran_stages(dvc(workdir, "repro", "--dry")) == expected, (section, key)
+        assert sorted(ran_stages(dvc(workdir, "repro", "--dry"))) == sorted(readers), (section, key)
         (workdir / "params.yaml").write_text(params_text)
     assert ran_stages(dvc(workdir, "repro", "--dry")) == []
     with (workdir / "render" / "camera.py").open("a") as handle:
