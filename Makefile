@@ -35,9 +35,9 @@ repro:
 	$(VENV)/bin/dvc repro
 	$(PY) -m scripts.scoreboard
 
-# One test process per core and one more: the long end-to-end modules wait on their subprocesses' I/O
-# (git, the S3 server, Ray's start) and would leave a core idle; each file runs in one process.
-TEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
+# One test process per core (a third on 2 cores measured 891 s against 743: the long modules then
+# share two cores three ways); each file runs in one process, the longest modules first.
+TEST_WORKERS ?= auto
 
 test: setup
 	@bash .ci/system-deps.sh --test
