@@ -62,7 +62,7 @@ stages:
       - render/pyrender_backend.py
       - sacpose/__init__.py
       - sacpose/config.py
-      - sacpose/preprocess.py
+      - sacpose/image_geometry.py
     params:
       - meshes
     outs:
@@ -102,7 +102,7 @@ stages:
       - render
       - sacpose/__init__.py
       - sacpose/config.py
-      - sacpose/preprocess.py
+      - sacpose/image_geometry.py
     params:
       - render
     outs:
@@ -160,7 +160,7 @@ stages:
       - sacpose/__init__.py
       - sacpose/config.py
       - sacpose/geometry.py
-      - sacpose/preprocess.py
+      - sacpose/image_geometry.py
     params:
       - pack
     outs:
@@ -198,6 +198,7 @@ stages:
       - sacpose/fine_grid.py
       - sacpose/geometry.py
       - sacpose/heads.py
+      - sacpose/image_geometry.py
       - sacpose/interaction.py
       - sacpose/keypoints.py
       - sacpose/losses.py
@@ -265,7 +266,7 @@ stages:
       - sacpose/__init__.py
       - sacpose/config.py
       - sacpose/geometry.py
-      - sacpose/preprocess.py
+      - sacpose/image_geometry.py
     params:
       - evaluate.mesh_sets
       - render
@@ -319,6 +320,7 @@ stages:
       - sacpose/fine_grid.py
       - sacpose/geometry.py
       - sacpose/heads.py
+      - sacpose/image_geometry.py
       - sacpose/interaction.py
       - sacpose/keypoints.py
       - sacpose/losses.py
@@ -378,6 +380,7 @@ stages:
       - sacpose/config.py
       - sacpose/drawing.py
       - sacpose/geometry.py
+      - sacpose/image_geometry.py
       - sacpose/preprocess.py
     params:
       - evaluate.seed

@@ -48,8 +48,8 @@ from pipeline.pairs.packing import ViewSource, pack
 from pipeline.params import PackConfig, SplitConfig
 from pipeline.pairs.shards import decode_view
 from pipeline.meshsets.splits import make_split, write_split
-from sacpose.preprocess import (composite, crop_transform, fold_inplane, mask_outline, prepare_view,
-                                to_tensor, warp)
+from sacpose.image_geometry import crop_transform, mask_outline, warp
+from sacpose.preprocess import composite, fold_inplane, prepare_view, to_tensor
 
 
 class Timed:

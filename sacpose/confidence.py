@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from scipy.stats import rankdata
 
 from sacpose.geometry import angular_error_deg
 
@@ -65,8 +64,12 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float | None:
     n_pos, n_neg = int(positive.sum()), int((~positive).sum())
     if n_pos == 0 or n_neg == 0:
         return None
-    ranks = rankdata(scores)  # Mann-Whitney U: the chance a positive outscores a negative
-    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    # Mann-Whitney U, counted: each positive scores above how many negatives, and ties with how many.
+    # Integer counts, so U is exact and the area the same bits as from rank sums.
+    negatives = np.sort(scores[~positive])
+    below = np.searchsorted(negatives, scores[positive], side="left")
+    tied = np.searchsorted(negatives, scores[positive], side="right") - below
+    return float((int(below.sum()) + 0.5 * int(tied.sum())) / (n_pos * n_neg))
 
 
 def reliability(probability: np.ndarray, correct: np.ndarray, bins: int = 10) -> list[dict]:

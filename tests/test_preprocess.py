@@ -1,4 +1,4 @@
-"""sacpose.preprocess: in-plane turn folded into R, square crop, resize and pad, background."""
+"""sacpose.preprocess and sacpose.image_geometry: in-plane turn folded into R, square crop, resize and pad, background."""
 from dataclasses import replace
 
 import cv2
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from sacpose.preprocess import (canonical_turn_deg, composite, crop_transform, fold_inplane, mask_outline,
-                                prepare_view, unfold_turns,
-                                rotation_about, warp, image_to_float, mask_to_float)
+from sacpose.image_geometry import crop_transform, mask_outline, rotation_about, warp
+from sacpose.preprocess import (canonical_turn_deg, composite, fold_inplane, prepare_view, unfold_turns, image_to_float,
+                                mask_to_float)
 from render.camera import inplane_rotation
 from tests.synthetic_views import intrinsics, look_at
 

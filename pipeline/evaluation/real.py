@@ -47,7 +47,8 @@ from pipeline.params import Co3dConfig, LinemodConfig, Params
 from pipeline.pairs.shards import PAIRS_SCHEMA, SCHEMAS, SHARD_SCHEMA_VERSION, VIEWS_SCHEMA, encode_rgba, schema_fingerprint, write_manifest, write_table
 from sacpose.metrics import per_group, summarise_errors
 from sacpose.geometry import rot_z
-from sacpose.preprocess import CanonicalTurn, crop_transform, mask_outline
+from sacpose.image_geometry import crop_transform, mask_outline
+from sacpose.preprocess import CanonicalTurn
 from pipeline.formats.real_views import RealDataError, RealView, unit_rng
 
 log = logging.getLogger("pipeline.evaluation.real")

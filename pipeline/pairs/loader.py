@@ -53,7 +53,8 @@ from pipeline.pairs import augment as aug
 from pipeline.pairs.shards import binary_column, decode_png, decode_view, open_table, read_manifest, verify_split
 from pipeline.pairs.shards import decode_depth_crop
 from sacpose.geometry import angular_error_deg
-from sacpose.preprocess import CanonicalTurn, fold_inplane, patch_surface_points, prepare_view, turn_image
+from sacpose.image_geometry import turn_image
+from sacpose.preprocess import CanonicalTurn, fold_inplane, patch_surface_points, prepare_view
 
 
 CANONICAL = CanonicalTurn()  # the transform of model.canonical_inplane, as sacpose.predict applies it

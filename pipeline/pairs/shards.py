@@ -42,7 +42,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.files import atomic_path, sha256_file, write_atomic
-from sacpose.preprocess import mask_outline
+from sacpose.image_geometry import mask_outline
 
 SHARD_SCHEMA_VERSION = 3  # 3: optional "depth" crops; 2: view crops as "rgba" in either codec (1 had PNG-only "rgba_png")
 PNG_COMPRESSION = 3  # zlib level: decode speed is the same for 1..9, level 3 is ~3% smaller than 1
@@ -134,7 +134,7 @@ def encode_view(rgb_png: bytes, mask_png: bytes, codec: str = "lz4") -> tuple[by
 
     The box covers every non-black pixel and every mask pixel, so nothing outside it
     differs from "black, no object". An empty view is a 1x1 transparent pixel at (0, 0).
-    ``outline`` is :func:`sacpose.preprocess.mask_outline` of the mask, flattened: the
+    ``outline`` is :func:`sacpose.image_geometry.mask_outline` of the mask, flattened: the
     loader's crop box comes from it without another pass over the mask.
     """
     bgr = decode_png(rgb_png, cv2.IMREAD_COLOR)  # (H, W, 3) BGR
