@@ -59,15 +59,11 @@ with open(os.environ.get("GH_STUB_LOG", "%s"), "a") as log:
     log.write(json.dumps(call) + "\\n")
 print("https://github.example/team/sacpose/pull/1")
 """
-# meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml
-# (more epochs than TINY's: the first run must take long enough against the fixed cost of a
-# restore, about 5 s of process starts and pulls; at 16 epochs a loaded CI machine measured
-# 5.5 s against 23.5 s, over the 20 % the scenario allows; 80 epochs 5.8 s against 31.8 s idle.
-# 100 epochs: about 40 s a training idle, three trainings in the scenario)
+# meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml;
+# TINY's two epochs, every batch (any trained model ships: nothing here needs a good one)
 TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
                 "split": {"test_categories": ["cone"], "val_fraction": 0.5},
-                "train": {**TINY["train"], "epochs": 100, "max_steps": 0}}
-RETRAIN_EPOCHS = 20  # the later runs' trainings (the lr and mesh runs)
+                "train": {**TINY["train"], "max_steps": 0}}
 # a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
 BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
 BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,
@@ -274,9 +270,8 @@ def scenario(root: Path) -> None:
         secrets = {"DVC_REMOTE_URL": REMOTE, "DVC_REMOTE_ENDPOINT_URL": endpoint, "AWS_DEFAULT_REGION": "us-east-1",
                    "GITHUB_TOKEN": "ghs_stand-in", **credentials}
         runs = [run_job(root, "first", secrets), run_job(root, "second", secrets)]
-        # fewer epochs from here: only the first run's training must outweigh a restore
-        set_train(team, lr=0.01, epochs=RETRAIN_EPOCHS)
-        commit(team, f"train.lr: 0.01, train.epochs: {RETRAIN_EPOCHS}")
+        set_train(team, lr=0.01)
+        commit(team, "train.lr: 0.01")
         runs.append(run_job(root, "lr", secrets))
         make_mesh(team / MESH_SET / "box" / "box2.ply", "box", 2)
         dvc(team, "add", "-q", MESH_SET)

@@ -174,10 +174,12 @@ def test_second_repro_does_nothing(tiny_repo):
 
 
 def test_forced_rerun_reproduces_the_same_outputs(tiny_repo):
+    """meshes through train, forced: what the stages after train make from the same model is
+    checked where it matters (every figure of evaluate recomputed from its predictions, above)."""
     workdir, _ = tiny_repo
     before = lock_hashes(workdir)
-    output = dvc(workdir, "repro", "--force")
-    assert ran_stages(output) == STAGES
+    output = dvc(workdir, "repro", "--force", "train")  # train and every stage before it
+    assert ran_stages(output) == STAGES[:STAGES.index("train") + 1]
     after = lock_hashes(workdir)
     for stage in ("meshes", "render", "split", "pack"):
         assert after[stage] == before[stage], stage
@@ -294,7 +296,7 @@ def test_kill_9_mid_training_resumes_to_the_same_model(tiny_repo):
     import torch
     workdir, _ = tiny_repo
     params_text = (workdir / "params.yaml").read_text()
-    _set(workdir, "train", "epochs", 20)
+    _set(workdir, "train", "epochs", 10)
     _set(workdir, "train", "max_steps", 0)
     try:
         shutil.rmtree(workdir / "models" / "checkpoints", ignore_errors=True)

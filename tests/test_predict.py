@@ -16,7 +16,7 @@ from render.camera import Camera, intrinsics, look_at
 from render.lighting import sample_lighting
 from sacpose.checkpoint import FORMAT_VERSION, CheckpointError, load_model, save_model
 from sacpose.model import SACPose
-from sacpose.predict import predict, read_rgba
+from sacpose.predict import main as predict_main, predict, read_rgba
 from tests.tiny import TINY_LOSS, TINY_MODEL, tiny_params_sections
 
 TINY = TINY_MODEL
@@ -45,6 +45,12 @@ def files(tmp_path_factory):
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "sacpose.predict", *map(str, args)], capture_output=True, text=True)
+
+
+def _main(capsys, *args) -> tuple[int, str]:
+    """The CLI's exit status and stderr, in this process (the command line itself: test_cli_json_...)."""
+    status = predict_main([str(a) for a in args])
+    return status, capsys.readouterr().err
 
 
 def test_cli_json_matches_the_model_in_python(files):
@@ -91,23 +97,23 @@ def test_batch_mode_writes_a_csv(files, tmp_path):
     (lambda r, t: ["--query", r / "query_rgb.jpg", "--query-mask", t / "empty.png", "--ref", r / "ref.png"],
      "empty.png: the mask has no foreground pixel"),
 ])
-def test_bad_inputs_name_the_file_and_the_problem(files, tmp_path, make_args, message):
+def test_bad_inputs_name_the_file_and_the_problem(files, tmp_path, make_args, message, capsys):
     root, _ = files
     (tmp_path / "garbage.png").write_bytes(b"\x89PNG not really")
     cv2.imwrite(str(tmp_path / "small.png"), np.full((10, 10), 255, np.uint8))
     cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((96, 96), np.uint8))
-    result = _cli("--model", root / "model.pt", *make_args(root, tmp_path))
-    assert result.returncode == 2 and message in result.stderr
+    status, stderr = _main(capsys, "--model", root / "model.pt", *make_args(root, tmp_path))
+    assert status == 2 and message in stderr
 
 
-def test_model_file_of_another_version_is_refused(files, tmp_path):
+def test_model_file_of_another_version_is_refused(files, tmp_path, capsys):
     root, _ = files
     state = torch.load(root / "model.pt", weights_only=False)
     state["version"] = FORMAT_VERSION + 1
     torch.save(state, tmp_path / "future.pt")
-    result = _cli("--model", tmp_path / "future.pt", "--query", root / "query.png", "--ref", root / "ref.png")
-    assert result.returncode == 2
-    assert f"format version {FORMAT_VERSION + 1}, this code reads version {FORMAT_VERSION}" in result.stderr
+    status, stderr = _main(capsys, "--model", tmp_path / "future.pt", "--query", root / "query.png", "--ref", root / "ref.png")
+    assert status == 2
+    assert f"format version {FORMAT_VERSION + 1}, this code reads version {FORMAT_VERSION}" in stderr
 
 
 def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(files):
@@ -116,7 +122,8 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
     from dataclasses import replace
 
     from sacpose.geometry import angular_error_deg
-    from sacpose.preprocess import fold_inplane, rotation_about, warp
+    from sacpose.image_geometry import rotation_about, warp
+    from sacpose.preprocess import fold_inplane
 
     root, _ = files
     torch.manual_seed(0)

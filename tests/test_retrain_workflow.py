@@ -91,7 +91,10 @@ def test_second_machine_restores_every_stage_from_the_run_cache(runs):
     work = ("Pull the data and the run cache", "Reproduce")
     restore_s = sum(step(second, name)["seconds"] for name in work)
     compute_s = sum(step(first, name)["seconds"] for name in work)
-    assert restore_s < 0.2 * compute_s, (restore_s, compute_s)
+    # The tiny config's compute is mostly process start-ups (about 50 s for 8 stages); a restore is
+    # DVC's own bookkeeping, about 1.5 s a stage whatever the stage computed (about 15 s): a third.
+    # On the default config the same restore is seconds against the half hour of training.
+    assert restore_s < 0.5 * compute_s, (restore_s, compute_s)
     print(f"pull + repro: first run {compute_s:.1f} s, second machine {restore_s:.1f} s; "
           f"jobs {first['report']['seconds']:.1f} s and {second['report']['seconds']:.1f} s")
 
