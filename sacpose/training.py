@@ -94,7 +94,10 @@ def seed_everything(seed: int, deterministic: bool) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     if deterministic:
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        # The eager half of torch.use_deterministic_algorithms: the public call also sets the
+        # compiler's flag, importing torch._inductor (1.6 s of every training process's start);
+        # compile_step sets that flag itself when it compiles.
+        torch._C._set_deterministic_algorithms(True, warn_only=True)
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
 
 
@@ -176,6 +179,8 @@ def compile_step(net: torch.nn.Module, cfg: TrainConfig, total_steps: int) -> to
         return None
     log.info("compiling the training step (torch.compile, train.compile=%s): the first step takes about three "
              "minutes on 2 CPU cores, every later one about 0.83x; train.compile=never runs it eagerly", cfg.compile)
+    if torch.are_deterministic_algorithms_enabled():  # seed_everything set the eager flag only
+        torch.use_deterministic_algorithms(True, warn_only=torch.is_deterministic_algorithms_warn_only_enabled())
     return torch.compile(net, dynamic=False)
 
 

@@ -14,7 +14,7 @@ from tests.dvc_stages import ROOT
 # module -> (arguments at a smoke size, the key of the JSON that holds the comparison with the baseline)
 SMOKE = {
     "loader": (["--views", "{missing}", "--size", "64", "--pairs", "32", "--rounds", "1", "--workers", "0",
-                "--breakdown-samples", "8", "--synthetic-objects", "18"], "ratios"),
+                "--breakdown-samples", "8", "--synthetic-objects", "12"], "ratios"),
     "model": (["--smoke", "--rounds", "1"], "ratio_to_default"),
     "pack": (["--views", "{missing}", "--objects", "4", "--rounds", "1"], "ratio"),
     "render": (["--smoke", "--objects", "2", "--sheet", "{tmp}/sheet.png"], "ratio_to_baseline"),

@@ -1,6 +1,7 @@
 """The training loop: resume equals an uninterrupted run, NaN guard, DDP on 2 CPU processes."""
 import os
 import socket
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -12,6 +13,8 @@ from sacpose.model import SACPose
 from sacpose.training import (COMPILE_MIN_STEPS, LossModule, NonFiniteLoss, TrainConfig, compile_step, make_optimizer,
                               make_schedule, optimisation_step, train)
 from tests.tiny import TINY_LOSS, TINY_MODEL
+
+ROOT = Path(__file__).resolve().parents[1]
 
 TINY = TINY_MODEL
 
@@ -135,6 +138,26 @@ def test_compile_auto_only_for_runs_long_enough_to_pay_for_it():
     assert compile_step(net, _cfg(compile="never"), 10 * COMPILE_MIN_STEPS) is None
     assert compile_step(net, _cfg(compile="auto"), COMPILE_MIN_STEPS) is not None
     assert compile_step(net, _cfg(compile="always"), 1) is not None
+
+
+def test_deterministic_seeding_sets_the_eager_flag_and_compiling_the_compilers_too():
+    import subprocess
+    import sys
+    # a fresh process: the flags are global, and whether torch._inductor was imported is the point
+    script = """
+import sys, torch
+from sacpose.training import seed_everything, compile_step, LossModule
+from tests.test_training import _cfg, _model
+seed_everything(0, deterministic=True)
+eager = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+         'torch._inductor' in sys.modules)
+compile_step(LossModule(_model()), _cfg(compile='always'), 1)
+import torch._inductor.config as inductor_config
+print(eager, inductor_config.deterministic)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("\n")[-2] == "(True, True, False) True"
 
 
 def test_compiled_training_matches_eager_and_runs_a_partial_batch_eagerly(tmp_path, monkeypatch):
