@@ -90,6 +90,9 @@ def commit(team: Path, message: str) -> None:
     sh(["chown", "-R", f"{runner.pw_uid}:{runner.pw_gid}", str(team.parent / "origin.git")])
 
 
+FORMATS = ("obj", "ply", "glb")  # the team's objects by index: every format a folder of meshes may hold
+
+
 def make_mesh(path: Path, category: str, index: int) -> None:
     makers = {"box": lambda i: trimesh.creation.box(extents=[1.0, 0.5 + 0.1 * i, 0.3]),
               "cone": lambda i: trimesh.creation.cone(radius=0.4, height=1.0 + 0.2 * i),
@@ -120,7 +123,7 @@ def make_origin(root: Path, user: pwd.struct_passwd) -> None:
     (team / "reference" / "baseline_eval.json").write_text(json.dumps(BASELINE_ANY))
     for category in ("box", "cone", "capsule"):
         for i in range(2):
-            make_mesh(team / MESH_SET / category / f"{category}{i}.ply", category, i)
+            make_mesh(team / MESH_SET / category / f"{category}{i}.{FORMATS[i]}", category, i)
     dvc(team, "add", "-q", MESH_SET)
     sh(GIT + ["init", "-q", "--bare", "-b", "main", str(origin)])
     sh(GIT + ["remote", "add", "origin", str(origin)], cwd=team)
@@ -273,7 +276,7 @@ def scenario(root: Path) -> None:
         set_train(team, lr=0.01)
         commit(team, "train.lr: 0.01")
         runs.append(run_job(root, "lr", secrets))
-        make_mesh(team / MESH_SET / "box" / "box2.ply", "box", 2)
+        make_mesh(team / MESH_SET / "box" / f"box2.{FORMATS[2]}", "box", 2)
         dvc(team, "add", "-q", MESH_SET)
         team_push(team, credentials)
         commit(team, "team set: box2")

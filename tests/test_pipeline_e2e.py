@@ -2,7 +2,9 @@
 
 One module-scoped run (meshes -> evaluate) is shared by the checks: every stage ran and
 wrote its outputs, a second `dvc repro` does nothing, a forced rerun reproduces the same
-output hashes, and a parameter or code change reruns exactly the stages it affects.
+output hashes, and a parameter or code change reruns exactly the stages it affects. A mesh set
+from a folder of .obj/.ply/.glb files, with its own unseen category, is the retrain scenario's
+(tests/test_retrain_workflow.py); `dvc exp run -S` is the imported-renders experiment's here.
 """
 import json
 import os
@@ -16,7 +18,6 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-import trimesh
 import yaml
 
 from tests.dvc_stages import stage_argv
@@ -189,40 +190,6 @@ def test_forced_rerun_reproduces_the_same_outputs(tiny_repo):
     assert model == dict(before["train"])["models/sacpose.pt"]
 
 
-def test_experiment_on_an_external_mesh_folder(tiny_repo, tmp_path):
-    workdir, _ = tiny_repo
-    root = tmp_path / "my_meshes"
-    makers = {"box": lambda i: trimesh.creation.box(extents=[1.0, 0.5 + 0.1 * i, 0.3]),
-              "cone": lambda i: trimesh.creation.cone(radius=0.4, height=1.0 + 0.2 * i),
-              "capsule": lambda i: trimesh.creation.capsule(height=1.0 + 0.3 * i, radius=0.3)}
-    formats = ["obj", "ply", "glb"]
-    for category, make in makers.items():
-        (root / category).mkdir(parents=True)
-        for i, ext in enumerate(formats):
-            mesh = make(i)
-            mesh.visual.vertex_colors = (mesh.vertices - mesh.vertices.min(0)) / mesh.extents * 200 + 30
-            mesh.export(root / category / f"{category}{i}.{ext}")
-    output = dvc(workdir, "exp", "run", "-n", "external", "-S", f"meshes.source={root}",
-                 "-S", "meshes.categories=[]", "-S", "split.test_categories=[cone]")
-    # the extra mesh sets do not depend on the main set: eval_sets stays as it was
-    assert ran_stages(output) == [s for s in STAGES if s != "eval_sets"]
-    shown = dvc(workdir, "exp", "show", "--json")
-    assert "external" in shown and str(root) in shown
-    # the experiment's commit holds its headline (git-tracked, cache: false), so exp show has numbers
-    experiment = _find(json.loads(shown), lambda d: d.get("name") == "external")
-    scores = _find(experiment, lambda d: "metrics/headline.json" in d)["metrics/headline.json"]["data"]
-    # the numbers are this experiment's: its test pairs are the cones' (3 objects), packed in the workspace
-    manifest = json.loads((workdir / "data" / "shards" / "test" / "manifest.json").read_text())
-    assert manifest["counts"]["objects"] == len(formats)
-    report = json.loads((workdir / "metrics" / "eval.json").read_text())
-    assert scores["test"]["mae"] == round(report["test"]["sacpose"]["mae_deg"], 2)
-    for method in ("sacpose", "identity"):
-        assert report["test"][method]["pairs"] == manifest["counts"]["pairs"] > 0
-    breakdown = json.loads((workdir / "metrics" / "eval_breakdown.json").read_text())
-    assert list(breakdown["test"]["sacpose"]["per_category"]) == ["cone"]
-    assert report["test"]["identity"]["mae_deg"] == pytest.approx(_mean_pair_angle(workdir / "data" / "shards" / "test"))
-
-
 def _mean_pair_angle(split_dir: Path) -> float:
     """The identity baseline's mAE from first principles: the mean ground-truth angle of the packed pairs."""
     from pipeline.pairs.loader import PairDataset
@@ -249,11 +216,16 @@ def test_experiment_on_imported_views_release_renders(tiny_repo, tmp_path):
     assert (views["backend"], views["rejected"]) == ("views_release", 0)
     assert views["rendered"] == sum(len(ids) for ids in exported.values()) == rendered["rendered"]
     assert views["rows"] == rendered["rows"]
-    experiment = _find(json.loads(dvc(workdir, "exp", "show", "--json")), lambda d: d.get("name") == "zero123")
+    shown = dvc(workdir, "exp", "show", "--json")
+    assert str(root) in shown  # the experiment's params
+    # the experiment's commit holds its headline (git-tracked, cache: false), so exp show has numbers
+    experiment = _find(json.loads(shown), lambda d: d.get("name") == "zero123")
     scores = _find(experiment, lambda d: "metrics/headline.json" in d)["metrics/headline.json"]["data"]
     report = json.loads((workdir / "metrics" / "eval.json").read_text())
     assert scores["test"]["mae"] == round(report["test"]["sacpose"]["mae_deg"], 2)
     assert report["test"]["sacpose"]["pairs"] == packed["pairs"]  # the same pairs as from the rendered views
+    assert report["test"]["identity"]["pairs"] == packed["pairs"]
+    assert report["test"]["identity"]["mae_deg"] == pytest.approx(_mean_pair_angle(workdir / "data" / "shards" / "test"))
 
 
 def _find(tree, match):

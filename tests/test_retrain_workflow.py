@@ -14,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -78,7 +79,14 @@ def test_first_run_computes_everything_and_pushes(runs):
     assert first["exit"] == 0, first["output"][-3000:]
     assert step(first, "uses actions/cache@v4")["log"].startswith("cache hit")  # the venv of the prepare phase
     assert executed(first) == STAGES
-    assert "6 objects in 3 categories" in step(first, "Reproduce")["log"]
+    assert "6 objects in 3 categories" in step(first, "Reproduce")["log"]  # .obj and .ply files, all loaded
+    # the test pairs are the unseen category's, both of its objects (split.test_categories: [cone])
+    metrics = Path(first["artifacts"]) / "metrics" / "metrics"
+    breakdown = json.loads((metrics / "eval_breakdown.json").read_text())
+    assert list(breakdown["test"]["sacpose"]["per_category"]) == ["cone"]
+    rows = pq.read_table(metrics / "predictions.parquet").to_pylist()
+    tested = {r["object_id"] for r in rows if r["split"] == "test"}
+    assert len(tested) == 2 and all(r["category"] == "cone" for r in rows if r["split"] == "test"), tested
     assert step(first, "Push the outputs and the run cache")["outcome"] == "success"
     assert "gate passed" in step(first, "Regression gate")["log"]
 
@@ -112,7 +120,7 @@ def test_a_mesh_added_to_the_tracked_set_reruns_meshes_and_what_follows(runs):
     run = by_name["mesh"]
     assert run["exit"] == 0, run["output"][-3000:]
     assert executed(run) == [s for s in STAGES if s != "eval_sets"]  # the extra sets do not read the main one
-    assert "7 objects in 3 categories" in step(run, "Reproduce")["log"]
+    assert "7 objects in 3 categories" in step(run, "Reproduce")["log"]  # box2.glb joined
 
 
 def test_a_baseline_out_of_reach_fails_the_job_with_the_gate_message(runs):
