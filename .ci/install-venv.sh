@@ -9,8 +9,10 @@ venv=$1 package=$2
 uv_version=0.13.15
 if "$venv/bin/python" -m pip install -q "uv==$uv_version"; then
   links=$("$venv/bin/python" -m pip config list 2>/dev/null | sed -n "s/^[^=]*find-links='\(.*\)'$/\1/p" | head -1)
-  UV_FIND_LINKS=${UV_FIND_LINKS:-$links} "$venv/bin/uv" pip install -q --system-certs --python "$venv/bin/python" \
-    -c constraints.txt -e "$package" && exit 0
+  # --compile-bytecode: what pip does by default. Without it every process compiles what it imports
+  # (where PYTHONDONTWRITEBYTECODE is set, as in many CI images, every time: 2.5 s more per torch import).
+  UV_FIND_LINKS=${UV_FIND_LINKS:-$links} "$venv/bin/uv" pip install -q --system-certs --compile-bytecode \
+    --python "$venv/bin/python" -c constraints.txt -e "$package" && exit 0
   echo "uv failed (above): installing with pip" >&2
 else
   echo "uv could not be installed: installing with pip" >&2
