@@ -22,8 +22,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ.setdefault(_name, _threads)
 
 # The modules that take minutes, first: `--dist loadfile` hands files out in collection order, so
-# these start at once on different workers instead of one of them ending the run alone.
-LONG_MODULES = ("test_retrain_workflow.py", "test_pipeline_e2e.py")
+# these start at once on different workers instead of one of them ending the run alone (on a fresh
+# machine test_training.py's torch.compile starts with a cold cache: about a minute).
+LONG_MODULES = ("test_retrain_workflow.py", "test_pipeline_e2e.py", "test_training.py", "test_render_ray.py")
 
 
 def pytest_collection_modifyitems(config, items):
