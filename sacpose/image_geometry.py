@@ -1,6 +1,7 @@
 """Image geometry of the model input: the in-plane turn, the square box around the object mask,
 and resampling through them. Pure numpy/OpenCV functions on arrays (no torch), so the pipeline's
-render and pack stages use them without importing the model's framework.
+render stage and its workers, which import the pair-shard format (its crop boxes come from here),
+start without importing torch.
 
 Pixel convention (docs/protocol.md): continuous image coordinates ``(u, v)`` with pixel
 ``(row i, column j)`` covering ``[j, j+1) x [i, i+1)``; its centre is ``(j+0.5, i+0.5)`` and
@@ -38,7 +39,7 @@ def turn_image(image: np.ndarray, theta_deg: float, centre: tuple[float, float])
     """``image`` (H, W[, C]) uint8 turned counter-clockwise on screen by ``theta_deg`` about ``centre``.
 
     On a square canvas that holds all of the turned image (placed anywhere: only its content
-    matters to :func:`canonical_turn_deg`): what a camera rolled by theta would have recorded,
+    matters to :func:`sacpose.preprocess.canonical_turn_deg`): what a camera rolled by theta would have recorded,
     resampled once (bilinear), as :func:`warp` resamples.
     """
     h, w = image.shape[:2]
