@@ -13,6 +13,10 @@ comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),+,$(EXTRAS))-$(DEPS_HASH)
 PACKAGE := $(if $(EXTRAS),.[$(EXTRAS)],.)
 export PYOPENGL_PLATFORM ?= egl
+# Python writes the bytecode of what it imports into the venv (and __pycache__/, ignored by git and
+# DVC), also where the environment says not to, as many CI images do: otherwise every process
+# recompiles what it imports, every time.
+unexport PYTHONDONTWRITEBYTECODE
 # Stage commands say `python`: it must be the venv's.
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 

@@ -18,7 +18,9 @@ def repo_root() -> Path:
 # torch's threads in the workers and in the stages they start do not oversubscribe them.
 if os.environ.get("PYTEST_XDIST_WORKER"):
     _threads = str(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
-    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    # TORCHINDUCTOR_COMPILE_THREADS: inductor's pool of compile processes (one per core by default)
+    # costs more than it saves on a core's share: the cold compile test 119 against 160 CPU-s
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "TORCHINDUCTOR_COMPILE_THREADS"):
         os.environ.setdefault(_name, _threads)
 
 # The modules that take minutes, first: `--dist loadfile` hands files out in collection order, so
