@@ -60,10 +60,11 @@ with open(os.environ.get("GH_STUB_LOG", "%s"), "a") as log:
 print("https://github.example/team/sacpose/pull/1")
 """
 # meshes from the team's folder instead of the procedural set; gate.* stays as in params.yaml;
-# TINY's two epochs, every batch (any trained model ships: nothing here needs a good one)
+# TINY's two epochs, every batch (any trained model ships: nothing here needs a good one); no extra
+# mesh set to render and score (the stage still runs: test_pipeline_e2e.py checks what it makes)
 TINY_RETRAIN = {**TINY, "meshes": {"source": MESH_SET, "categories": []},
                 "split": {"test_categories": ["cone"], "val_fraction": 0.5},
-                "train": {**TINY["train"], "max_steps": 0}}
+                "train": {**TINY["train"], "max_steps": 0}, "evaluate": {"mesh_sets": []}}
 # a baseline every model passes (mAE can only fall, Acc@30 only rise), and one none can
 BASELINE_ANY = {"test": {"sacpose": {"pairs": 1, "mae_deg": 180.0, "median_deg": 180.0, "acc15": 0.0, "acc30": 0.0}}}
 BASELINE_UNREACHABLE = {"test": {"sacpose": {"pairs": 1, "mae_deg": 0.0, "median_deg": 0.0, "acc15": 1.0,
