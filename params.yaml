@@ -6,20 +6,20 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   source: procedural
   seed: 0  # seed of the procedural shapes
   objects_per_category: 60  # procedural objects built per category (seen and unseen categories alike)
-  assemblies: 3000  # random part assemblies (category "assembly", train only) added to the procedural set
+  assemblies: 2200  # random part assemblies (category "assembly", train only) added to the procedural set
   assembly_mirror_p: 0.0  # share of the assemblies made mirror-symmetric (reflected in a plane through them)
   assembly_lathe_p: 0.0  # chance that an assembly part is a random surface of revolution
   shape_families:  # object-like training families (train only, like the assemblies): objects of each
-    blob: 0  # deformed spheres: stones, fruit, gourds
-    vessel: 0  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs
-    solid: 0  # superquadrics: rounded boxes, cushions, capsules
+    blob: 300  # deformed spheres: stones, fruit, gourds
+    vessel: 300  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs
+    solid: 200  # superquadrics: rounded boxes, cushions, capsules
   appearance:  # weights of the procedural objects' appearance modes, one drawn per object
     parts: 0.5  # each part its own palette colour, with two gradients and stripes
     single: 0.1  # one palette colour for the object, gradients and stripes kept
     plain: 0.2  # one flat material colour (white, grey, black, wood, metal, plastic)
     two_tone: 0.1  # a body material and an accent material on other parts
     textured: 0.1  # a material under smooth noise, a printed band half the time
-  appearance_categories: [assembly]  # categories that draw from appearance (the rest keep parts); [] = all
+  appearance_categories: [assembly, blob, vessel, solid]  # categories drawing from appearance (others: parts); [] = all
   categories: []  # procedural categories to build (LVIS categories with lvis_annotations); [] = all
   max_file_mb: 256.0  # mesh files above this size (MB) are rejected unread
   max_faces: 2000000  # meshes with more faces are rejected

@@ -26,7 +26,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from pipeline.files import write_atomic
 from pipeline.meshsets.sources import build_index
-from pipeline.params import MeshesConfig
+from pipeline.params import MeshesConfig, ShapeFamilies
 from pipeline.rendering.run import render_index
 from pipeline.formats.views_release import export_views_release, index_rows
 from render import RenderConfig
@@ -80,8 +80,9 @@ def main(argv=None) -> int:
                      "baseline": "pyrender render pool at the same size", "sizes": {}}
     with tempfile.TemporaryDirectory(prefix="bench-views-release-") as tmp:
         scratch = Path(tmp)
-        # the twelve categories alone: their objects, not the training assemblies
-        mesh_rows = build_index(MeshesConfig(objects_per_category=per_category, assemblies=0),
+        # the twelve categories alone: their objects, not the training assemblies and families
+        mesh_rows = build_index(MeshesConfig(objects_per_category=per_category, assemblies=0,
+                                             shape_families=ShapeFamilies()),
                                 scratch / "meshes").to_pylist()
         mesh_rows = sorted(mesh_rows, key=lambda r: r["object_id"])[:: max(1, len(mesh_rows) // args.objects)]
         mesh_rows = mesh_rows[:args.objects]

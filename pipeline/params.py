@@ -66,20 +66,21 @@ class MeshesConfig:
     # Random part assemblies (category "assembly") added to the procedural set: open-ended shape
     # diversity for training; list "assembly" in split.train_only_categories to keep them out of test.
     # Built when `categories` is empty or names "assembly".
-    assemblies: int = field(default=3000, metadata={"min": 0, "max": 1_000_000})
+    assemblies: int = field(default=2200, metadata={"min": 0, "max": 1_000_000})
     # Share of the assemblies made mirror-symmetric (reflected in a plane through them), and the
     # chance that a part is a random surface of revolution; 0 leaves the assemblies as they were.
     assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
-    # Object-like families (train only, like the assemblies), built when `categories` is empty or names them.
-    shape_families: ShapeFamilies = ShapeFamilies()
+    # Object-like families (train only, like the assemblies), built when `categories` is empty or names them
+    # (the default: 800 beside 2200 assemblies; docs/probes.md, twenty-second stop).
+    shape_families: ShapeFamilies = ShapeFamilies(blob=300, vessel=300, solid=200)
     # How the procedural objects are coloured: weights of the appearance modes, drawn per object
     # (the default: half of them in object-like looks; docs/probes.md, twenty-first stop).
     appearance: AppearanceWeights = AppearanceWeights(parts=0.5, single=0.1, plain=0.2, two_tone=0.1, textured=0.1)
     # Categories whose objects draw their appearance from `appearance`; the others keep `parts`.
-    # Empty: every category. [assembly] re-colours the training assemblies and leaves the seen and
-    # unseen categories' objects (validation, test) exactly as they were.
-    appearance_categories: tuple[str, ...] = ("assembly",)
+    # Empty: every category. The train-only shapes alone (the default) re-colours them and leaves the
+    # seen and unseen categories' objects (validation, test) exactly as they were.
+    appearance_categories: tuple[str, ...] = ("assembly", "blob", "vessel", "solid")
     # Procedural categories to build (LVIS categories with `lvis_annotations`); empty means all of them.
     categories: tuple[str, ...] = ()
     # Files above this size are rejected rather than loaded (protects the render workers).

@@ -7,7 +7,8 @@
 
 meshes:
   objects_per_category: 200  # a larger set for a GPU run
-  assemblies: 0  # the paper trains on real categories only (the CPU default adds 3000 random assemblies)
+  assemblies: 0  # the paper trains on real categories only (the CPU default adds 2200 random assemblies)
+  shape_families: {blob: 0, vessel: 0, solid: 0}  # nor the CPU default's 800 object-like family objects
 
 split:
   train_objects_per_category: 0  # every object of a seen category trains (the CPU default keeps 1)

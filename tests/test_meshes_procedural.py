@@ -105,7 +105,8 @@ def _run_stage(workdir, repo_root, params_text):
 
 
 def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
-    params = "meshes:\n  objects_per_category: 3\n  assemblies: 2\n  seed: 1\n"
+    params = ("meshes:\n  objects_per_category: 3\n  assemblies: 2\n  seed: 1\n"
+              "  shape_families: {blob: 0, vessel: 0, solid: 0}\n")
     outputs = []
     for name in ("a", "b"):
         workdir = tmp_path / name
@@ -124,7 +125,7 @@ def test_stage_in_temporary_directory_is_deterministic(tmp_path, repo_root):
 
 def test_assemblies_are_added_on_request_and_vary(tmp_path):
     from pipeline.meshsets.sources import build_procedural
-    from pipeline.params import MeshesConfig
+    from pipeline.params import MeshesConfig, ShapeFamilies
     rows = build_procedural(MeshesConfig(categories=("mug", "assembly"), objects_per_category=1, assemblies=3),
                             tmp_path)
     assemblies = [r for r in rows if r["category"] == "assembly"]
@@ -136,7 +137,7 @@ def test_assemblies_are_added_on_request_and_vary(tmp_path):
     assert [r["category"] for r in build_procedural(MeshesConfig(categories=("mug",), objects_per_category=1,
                                                                  assemblies=3), tmp_path / "none")] == ["mug"]
     assert sum(r["category"] == "assembly" for r in build_procedural(
-        MeshesConfig(objects_per_category=1, assemblies=2), tmp_path / "all")) == 2
+        MeshesConfig(objects_per_category=1, assemblies=2, shape_families=ShapeFamilies()), tmp_path / "all")) == 2
 
 
 def test_procedural_set_is_the_same_built_over_processes(tmp_path):
