@@ -72,7 +72,7 @@ class MeshesConfig:
     assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     # Object-like families (train only, like the assemblies), built when `categories` is empty or names them
-    # (the default: 800 beside 2200 assemblies; docs/probes.md, twenty-second stop).
+    # (the default: 800 beside 2200 assemblies; docs/probes.md, twenty-third stop).
     shape_families: ShapeFamilies = ShapeFamilies(blob=300, vessel=300, solid=200)
     # How the procedural objects are coloured: weights of the appearance modes, drawn per object
     # (the default: half of them in object-like looks; docs/probes.md, twenty-first stop).
