@@ -130,6 +130,6 @@ def load_model(path: Path, device: torch.device | str = "cpu") -> tuple[SACPose,
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit the stored model config: {err}") from None
     if state.get("confidence_calibration"):
-        model.calibration = Calibration(**state["confidence_calibration"])
+        model.calibration = Calibration.from_dict(state["confidence_calibration"])
     meta = {k: v for k, v in state.items() if k != "model"}
     return model.to(device).eval(), meta

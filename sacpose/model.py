@@ -24,7 +24,7 @@ import torch.nn as nn
 from .backbone import ViTBackbone, load_croco_weights
 from .config import LossConfig, ModelConfig
 from .correspondence import CorrespondenceEstimator
-from .confidence import Calibration, answer_spread_deg
+from .confidence import Calibration, answer_spread_deg, match_evidence
 from .decoder import ReconstructionDecoder
 from .fine_grid import FineGrid, cell_mask
 from .geometry import chordal_mean, mirror_rotation
@@ -44,7 +44,7 @@ class SACPose(nn.Module):
     def __init__(self, cfg: ModelConfig = ModelConfig(), loss: LossConfig = LossConfig()):
         super().__init__()
         self.cfg, self.loss_cfg = cfg, loss
-        self.calibration: Calibration | None = None  # spread of the answers -> P(error < 30 deg); set after training
+        self.calibration: Calibration | None = None  # the answers' evidence -> P(error < 30 deg); set after training
         if loss.geometry_weight > 0 and (cfg.points == "ray" or cfg.regression != "correspondence"
                                          or cfg.keypoints == "random"):
             raise ValueError("loss.geometry_weight > 0 needs model.points=match, model.regression=correspondence "
@@ -122,14 +122,16 @@ class SACPose(nn.Module):
     def estimate(self, query_img: torch.Tensor, ref_img: torch.Tensor, views: str | None = None
                  ) -> dict[str, torch.Tensor]:
         """(B, 3, S, S) x 2 -> dR (B, 3, 3) and, where the model has one, mean keypoint confidence (B,):
-        the chordal mean of the answers of ``views`` (default ``model.test_time_views``; one when "given")."""
+        the chordal mean of the answers of ``views`` (default ``model.test_time_views``; one when "given").
+        The evidence the calibrated confidence reads (sacpose/confidence.py), each (B,): spread_deg with
+        several answers; fit_residual and match_peak, averaged over the answers, with the matching head."""
         views = self.cfg.test_time_views if views is None else views
         if views not in ("given", "swap", "mirror_swap"):
             raise ValueError(f"test-time views {views!r}: expected given, swap or mirror_swap")
         B = query_img.shape[0]
         passes = [(query_img, ref_img, False)] + ([(query_img.flip(-1), ref_img.flip(-1), True)]
                                                    if views == "mirror_swap" else [])
-        rotations, confidences = [], []
+        rotations, confidences, evidence = [], [], []
         for query, ref, mirrored in passes:
             out = self(query, ref, symmetric=views != "given", reconstruct=False)
             dR = out["dR"]  # (B, 3, 3), or (2B, 3, 3) = [query as query; reference as query]
@@ -141,12 +143,18 @@ class SACPose(nn.Module):
             rotations.append(dR)
             if "confidence" in out:
                 confidences.append(out["confidence"].mean(-1).reshape(-1, B))
+            if "match_log_prob" in out:  # the matching head: how well the matches fit one rotation
+                found = match_evidence(out["points_query"], out["points_ref"], out["confidence"], out["dR"],
+                                       out["match_log_prob"])
+                evidence.append({k: v.reshape(-1, B) for k, v in found.items()})  # each (answers, B)
         rotations = torch.cat(rotations)  # (V, B, 3, 3)
         result = {"dR": rotations[0] if len(rotations) == 1 else chordal_mean(rotations)}
         if len(rotations) > 1:  # how far the answers scatter: what the calibrated confidence reads
             result["spread_deg"] = answer_spread_deg(rotations, result["dR"])  # (B,)
         if confidences:
             result["confidence"] = torch.cat(confidences).mean(0)  # (B,)
+        for name in evidence[0] if evidence else ():
+            result[name] = torch.cat([e[name] for e in evidence]).mean(0)  # (B,) over the answers
         return result
 
     @torch.no_grad()

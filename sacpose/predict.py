@@ -39,8 +39,8 @@ class InputError(ValueError):
 @dataclass(frozen=True)
 class Prediction:
     dR: np.ndarray          # (3, 3)
-    # P(error < 30 deg) from the spread of the test-time answers where the model file is calibrated,
-    # else the mean keypoint confidence in (0, 1); NaN without either
+    # P(error < 30 deg) from the evidence of the model's answers (sacpose/confidence.py) where the
+    # model file is calibrated, else the mean keypoint confidence in (0, 1); NaN without either
     confidence: float
     spread_deg: float = float("nan")  # how far the test-time answers scatter (NaN with one answer)
 
@@ -114,8 +114,9 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
     ref, _ = model_inputs(ref_rgba, size, turns[1])
     out = model.estimate(query[None], ref[None])
     spread = float(out["spread_deg"][0]) if "spread_deg" in out else float("nan")
-    if model.calibration is not None and "spread_deg" in out:
-        confidence = float(model.calibration.probability(spread))
+    if model.calibration is not None and all(name in out for name in model.calibration.evidence):
+        confidence = float(model.calibration.probability({name: out[name].double().numpy()
+                                                          for name in model.calibration.evidence})[0])
     else:
         confidence = float(out["confidence"].mean()) if "confidence" in out else float("nan")
     return Prediction(canonical.unfold(out["dR"][0].double().numpy(), *turns), confidence, spread)

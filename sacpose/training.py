@@ -24,6 +24,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from .config import TrainConfig
+from .confidence import EVIDENCE
 from .geometry import angular_error_deg
 from .metrics import summarise_errors
 
@@ -233,13 +234,14 @@ def optimisation_step(net: torch.nn.Module, batch: dict, step: int, optimizer: t
 @torch.no_grad()
 def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torch.device,
                     views: str | None = None) -> dict[str, np.ndarray]:
-    """Per-pair predictions on ``loader``: errors (deg), gt angles (deg), dR_pred, confidence, the spread
-    of the test-time answers (``views``: the test-time views, default the model's ``test_time_views``)."""
+    """Per-pair predictions on ``loader``: errors (deg), gt angles (deg), dR_pred, confidence and the
+    evidence of ``sacpose.confidence.EVIDENCE`` (NaN where the model reports none; ``views``: the
+    test-time views, default the model's ``test_time_views``)."""
     module = model.module if hasattr(model, "module") else model
     was_training = module.training
     module.eval()
     parts: dict[str, list] = {"error_deg": [], "gt_angle_deg": [], "dR_pred": [], "confidence": [], "pair_id": [],
-                              "spread_deg": []}
+                              **{name: [] for name in EVIDENCE}}
     for batch in loader:
         batch = to_device(batch, device)
         out = module.estimate(batch["query"], batch["ref"], views)
@@ -251,8 +253,9 @@ def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torc
         conf = out.get("confidence")
         parts["confidence"].append(conf.cpu() if conf is not None else torch.full((len(dR_gt),), float("nan")))
         parts["pair_id"].append(torch.as_tensor(batch["pair_id"]).cpu())
-        spread = out.get("spread_deg")  # the test-time answers' scatter (NaN with one answer)
-        parts["spread_deg"].append(spread.cpu() if spread is not None else torch.full((len(dR_gt),), float("nan")))
+        for name in EVIDENCE:  # what the calibrated confidence reads; NaN where the model has none
+            found = out.get(name)
+            parts[name].append(found.cpu() if found is not None else torch.full((len(dR_gt),), float("nan")))
     module.train(was_training)
     if not parts["error_deg"]:
         return {k: np.zeros((0,)) for k in parts}

@@ -153,9 +153,9 @@ def run_model(model: SACPose, split_dir: Path, params: Params, device: torch.dev
     dR = result["dR_pred"][order]
     if model.cfg.canonical_inplane:  # the model saw canonically turned images: back to the images as given
         dR = np.stack([CANONICAL.unfold(dR[i], *loader.dataset.canonical_turns(i)) for i in range(len(dR))])
-    # the reported confidence: P(error < 30 deg) from the answers' spread where the model file is
+    # the reported confidence: P(error < 30 deg) from the answers' evidence where the model file is
     # calibrated, else the mean keypoint confidence
-    confidence = calibration.probability(result["spread_deg"]) if calibration is not None else result["confidence"]
+    confidence = calibration.probability(result) if calibration is not None else result["confidence"]
     return MethodResult(dR, confidence=confidence[order], seconds=time.perf_counter() - start)
 
 

@@ -118,14 +118,16 @@ def build_model(params: Params) -> SACPose:
 
 
 def calibrate_confidence(model: SACPose, val_loader) -> Calibration | None:
-    """P(error < 30 deg) from the spread of the model's test-time answers, fitted on the validation subset."""
+    """P(error < 30 deg) from the evidence of the model's answers (sacpose/confidence.py), fitted on the
+    validation subset."""
     if val_loader is None or model.cfg.test_time_views == "given":
         return None
     scored = rotation_errors(model, val_loader, next(model.parameters()).device)
-    calibration = fit_calibration(scored["spread_deg"], scored["error_deg"])
-    log.info("confidence: P(error < 30) = sigmoid(%.3f %+.3f log(1 + spread)) on %d validation pairs (AUROC %.3f)",
-             calibration.a, calibration.b, calibration.pairs,
-             auroc(calibration.probability(scored["spread_deg"]), scored["error_deg"] < 30) or float("nan"))
+    calibration = fit_calibration(scored, scored["error_deg"])
+    terms = " ".join(f"{w:+.3f} {name}" for w, name in zip(calibration.weights[1:], calibration.features))
+    log.info("confidence: P(error < 30) = sigmoid(%.3f %s) on %d validation pairs (AUROC %.3f)",
+             calibration.weights[0], terms, calibration.pairs,
+             auroc(calibration.probability(scored), scored["error_deg"] < 30) or float("nan"))
     return calibration
 
 
