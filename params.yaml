@@ -149,8 +149,6 @@ train:
   augment_background_p: 0.5  # per image: chance of a random background behind the mask
   augment_residual_turn_p: 0.3  # per pair: chance the query turns again after its canonical turn, folded into dR
   augment_residual_turn_deg: 180.0  # the residual turn's range U[-deg, deg], deg
-  augment_colour_p: 0.0  # per image: chance the object's RGB is scaled by brightness x per-channel gains
-  augment_colour_strength: 0.3  # brightness and each channel gain drawn from U[1 - s, 1 + s]
   device: auto  # auto (CUDA if available, else CPU) | cpu | cuda
   amp: false  # bfloat16 autocast on CUDA
   compile: auto  # torch.compile the training step: auto (runs of 10000 steps or more) | always | never

@@ -15,8 +15,6 @@ train:
   augment_background_p: 0.5
   augment_residual_turn_p: 0.3
   augment_residual_turn_deg: 180.0
-  augment_colour_p: 0.0
-  augment_colour_strength: 0.3
   device: auto
   amp: false
   compile: auto

@@ -40,7 +40,6 @@ RULES = (
          "model.triangulate_iters=0 and triangulate_train=false", ("model.triangulate_prior",)),
     Rule(lambda p: not p.model.confidence, "model.confidence=false", ("loss.alpha",)),
     Rule(lambda p: p.train.schedule != "step", "train.schedule is not step", ("train.step_epochs", "train.step_gamma")),
-    Rule(lambda p: p.train.augment_colour_p == 0, "train.augment_colour_p=0", ("train.augment_colour_strength",)),
     Rule(lambda p: p.train.augment_residual_turn_p == 0, "train.augment_residual_turn_p=0",
          ("train.augment_residual_turn_deg",)),
     Rule(lambda p: p.render.backend != "blender", "render.backend is not blender",

@@ -1,6 +1,6 @@
 """A training probe: train params.yaml (plus overrides) for a number of steps and log a learning curve.
 
-    python -m research train --name colour50 --steps 1500 --eval-every 500 -S train.augment_colour_p=0.5
+    python -m research train --name residual50 --steps 1500 --eval-every 500 -S train.augment_residual_turn_p=0.5
 
 Every ``--eval-every`` steps it scores a fixed subset of the training pairs (no augmentation,
 the model in eval mode), the validation pairs (seen categories, other objects) and the test

@@ -212,10 +212,6 @@ class TrainConfig:
         "min": 0.0, "max": 1.0, "help": "per pair: the query turned again after its canonical turn (in-plane residuals to learn)"})
     augment_residual_turn_deg: float = field(default=180.0, metadata={
         "min": 0.0, "max": 180.0, "help": "the residual turn's range U[-deg, deg]"})
-    augment_colour_p: float = field(default=0.0, metadata={
-        "min": 0.0, "max": 1.0, "help": "per image: the object's RGB scaled by brightness x per-channel gains"})
-    augment_colour_strength: float = field(default=0.3, metadata={
-        "min": 0.0, "max": 0.9, "help": "brightness and each channel gain drawn from U[1 - s, 1 + s]"})
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = field(default=False, metadata={"help": "bfloat16 autocast on CUDA"})
     # auto: torch.compile the training step when the run has COMPILE_MIN_STEPS or more steps

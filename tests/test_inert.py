@@ -43,7 +43,8 @@ def test_the_default_and_the_paper_profile_name_what_their_options_ignore():
 def test_changing_the_option_makes_the_key_count_again():
     assert "model.n_kpt" in inert_keys(params_with(), ("model",))
     assert "model.n_kpt" not in inert_keys(params_with("model.keypoints=learned"), ("model",))
-    assert "train.augment_colour_strength" not in inert_keys(params_with("train.augment_colour_p=0.5"), ("train",))
+    assert "train.augment_residual_turn_deg" in inert_keys(params_with("train.augment_residual_turn_p=0"), ("train",))
+    assert "train.augment_residual_turn_deg" not in inert_keys(params_with(), ("train",))
 
 
 def test_a_stage_names_its_inert_keys_in_one_warning_line(tmp_path):

@@ -108,27 +108,6 @@ def test_residual_turn_turns_the_query_after_its_canonical_turn(packed):
     assert np.std(angles) > 10  # drawn, not one fixed turn
 
 
-def test_colour_augmentation_scales_the_object_colours_and_nothing_else(packed):
-    """train.augment_colour_p: the object's RGB is scaled per channel (background and label untouched)."""
-    options = dict(seed=5, inplane_p=0.0, background_p=0.0)
-    plain = PairDataset(packed["shards"] / "train", S, **options)
-    coloured = PairDataset(packed["shards"] / "train", S, colour_p=1.0, colour_strength=0.3, **options)
-    gains = []
-    for index in range(6):
-        (q0, r0), (q1, r1) = plain.perturbations(index, 0), coloured.perturbations(index, 0)
-        assert (q1.theta_deg, q1.bg_kind, r1.theta_deg, r1.bg_kind) == (q0.theta_deg, q0.bg_kind, r0.theta_deg, r0.bg_kind)
-        a, b = plain[(0, index)], coloured[(0, index)]
-        assert torch.equal(a["dR"], b["dR"]) and torch.equal(a["query_mask"], b["query_mask"])
-        for side, perturbation in (("query", q1), ("ref", r1)):
-            gain = torch.tensor(perturbation.colour_gain, dtype=torch.float64)[:, None, None]  # (3, 1, 1)
-            assert ((0.7 * 0.7 - 1e-9 <= gain) & (gain <= 1.3 * 1.3 + 1e-9)).all()
-            expected = (a[side].double() * gain).clamp(0, 255)
-            # the gain acts before resampling: equal to one rounding step but where a source pixel saturated
-            assert ((b[side].double() - expected).abs() <= 2.0).double().mean() > 0.95
-            gains.append(perturbation.colour_gain)
-    assert np.std(np.asarray(gains)) > 0.05
-
-
 def test_eval_samples_do_not_change_between_epochs(packed):
     dataset = PairDataset(packed["shards"] / "val", S)
     first = dataset[(0, 2)]

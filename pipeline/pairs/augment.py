@@ -31,15 +31,12 @@ class Perturbation:
     ``residual_deg``: a further turn after the canonical turn (training only): the canonical turn
     removes the in-plane rotation an image was given, so without it the model never sees the
     in-plane residuals that the canonical turn leaves on pairs whose shading disagrees.
-    ``colour_gain``: per-channel RGB gains of the object (training only), applied to the image
-    before anything is measured on it: unseen objects come in colours no training object had.
     """
 
     theta_deg: float = 0.0
     bg_kind: int = NONE
     bg_seed: int = 0
     residual_deg: float = 0.0
-    colour_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 def draw_perturbation(rng: np.random.Generator, inplane_p: float, background_p: float,
@@ -60,25 +57,6 @@ def with_residual_turn(rng: np.random.Generator, perturbation: Perturbation, p: 
     """``perturbation`` with a residual turn U[-max_deg, max_deg] with probability ``p``; 2 draws always."""
     take, angle = rng.random(), rng.uniform(-max_deg, max_deg)
     return replace(perturbation, residual_deg=float(angle)) if take < p else perturbation
-
-
-def with_colour_gain(rng: np.random.Generator, perturbation: Perturbation, p: float,
-                     strength: float) -> Perturbation:
-    """``perturbation`` with RGB gains (brightness x per-channel, each U[1 - s, 1 + s]) with
-    probability ``p``; 5 draws always."""
-    take, brightness, gains = rng.random(), rng.uniform(1 - strength, 1 + strength), \
-        rng.uniform(1 - strength, 1 + strength, 3)
-    if take >= p:
-        return perturbation
-    return replace(perturbation, colour_gain=tuple(float(brightness * g) for g in gains))
-
-
-def apply_colour_gain(rgba: np.ndarray, gain: tuple[float, float, float]) -> np.ndarray:
-    """(H, W, 4) uint8 with its RGB scaled by ``gain`` and saturated; the object only, as the
-    render's RGB is black outside the mask (premultiplied), and alpha unchanged."""
-    if gain == (1.0, 1.0, 1.0):
-        return rgba
-    return cv2.multiply(rgba, np.array(gain + (1.0,), dtype=np.float64))  # (H, W, 4) uint8, saturating
 
 
 def make_background(kind: int, seed: int, size: int, images: Sequence[np.ndarray] = ()) -> np.ndarray | None:

@@ -65,8 +65,7 @@ class PairDataset(Dataset):
 
     def __init__(self, split_dir: str | Path, image_size: int, augment: bool | None = None, seed: int = 0,
                  inplane_p: float = 0.5, background_p: float = 0.5, verify: bool = True, canonical: bool = False,
-                 points_grid: int = 0, residual_turn_p: float = 0.0, residual_turn_deg: float = 180.0,
-                 colour_p: float = 0.0, colour_strength: float = 0.3):
+                 points_grid: int = 0, residual_turn_p: float = 0.0, residual_turn_deg: float = 180.0):
         self.split_dir = Path(split_dir)
         manifest = verify_split(self.split_dir) if verify else read_manifest(self.split_dir)
         self.split = manifest["split"]
@@ -75,7 +74,6 @@ class PairDataset(Dataset):
         self.seed, self.inplane_p, self.background_p = seed, inplane_p, background_p
         self.canonical = bool(canonical)
         self.residual_turn_p, self.residual_turn_deg = float(residual_turn_p), float(residual_turn_deg)
-        self.colour_p, self.colour_strength = float(colour_p), float(colour_strength)
         self.points_grid = int(points_grid)
         if self.points_grid and self.image_size % self.points_grid:
             raise ValueError(f"points_grid={points_grid} must divide image_size={image_size}")
@@ -147,8 +145,6 @@ class PairDataset(Dataset):
                           aug.draw_perturbation(rng, self.inplane_p, self.background_p, self.kinds))
             if self.residual_turn_p > 0:  # drawn last, so p = 0 leaves every other draw as it was
                 query = aug.with_residual_turn(rng, query, self.residual_turn_p, self.residual_turn_deg)
-            if self.colour_p > 0:
-                query, ref = (aug.with_colour_gain(rng, side, self.colour_p, self.colour_strength) for side in (query, ref))
             return query, ref
         p = self.pairs
         return tuple(aug.Perturbation(float(p[f"{side}_theta_deg"][index]), int(p[f"{side}_bg"][index]),
@@ -168,12 +164,11 @@ class PairDataset(Dataset):
         :class:`CanonicalTurn` measured on each image as given (:meth:`given_image`)."""
         perturbations = self.perturbations(index, epoch)
         views = (int(self.pairs["query"][index]), int(self.pairs["ref"][index]))
-        return tuple(CANONICAL.turn_deg(self.given_image(v, p.theta_deg, aug.apply_colour_gain(
-            decode_view(self.view_bytes(v)), p.colour_gain))) for v, p in zip(views, perturbations))
+        return tuple(CANONICAL.turn_deg(self.given_image(v, p.theta_deg)) for v, p in zip(views, perturbations))
 
     def _image(self, view: int, perturbation: aug.Perturbation
                ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, float, tuple | None]:
-        rgba = aug.apply_colour_gain(decode_view(self.view_bytes(view)), perturbation.colour_gain)
+        rgba = decode_view(self.view_bytes(view))
         turn, extra = perturbation.theta_deg, 0.0
         if self.canonical:  # the canonical turn of the image as given, on top of its perturbation
             extra = CANONICAL.turn_deg(self.given_image(view, perturbation.theta_deg, rgba))
@@ -221,8 +216,7 @@ def augment_options(cfg, model_cfg, points_grid: int) -> dict:
     (one place, so the train stage and the probes augment alike)."""
     return dict(inplane_p=cfg.augment_inplane_p, background_p=cfg.augment_background_p,
                 canonical=model_cfg.canonical_inplane, points_grid=points_grid,
-                residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg,
-                colour_p=cfg.augment_colour_p, colour_strength=cfg.augment_colour_strength)
+                residual_turn_p=cfg.augment_residual_turn_p, residual_turn_deg=cfg.augment_residual_turn_deg)
 
 
 PAIR_COLUMNS = ("pair_id", "object_id", "category", "query", "ref", "query_view", "ref_view", "angle_deg",
