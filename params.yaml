@@ -9,7 +9,6 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
   assemblies: 2200  # random part assemblies (category "assembly", train only) added to the procedural set
   assembly_mirror_p: 0.0  # share of the assemblies made mirror-symmetric (reflected in a plane through them)
   assembly_lathe_p: 0.0  # chance that an assembly part is a random surface of revolution
-  assembly_aligned_p: 0.0  # share of the assemblies whose parts all share the object's axes (furniture, boxes, bricks)
   shape_families:  # object-like training families (train only, like the assemblies): objects of each
     blob: 300  # deformed spheres: stones, fruit, gourds
     vessel: 300  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs

@@ -71,8 +71,6 @@ class MeshesConfig:
     # chance that a part is a random surface of revolution; 0 leaves the assemblies as they were.
     assembly_mirror_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     assembly_lathe_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
-    # Share of the assemblies whose parts are all axis-aligned (as in furniture, boxes, bricks); 0 draws nothing.
-    assembly_aligned_p: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
     # Object-like families (train only, like the assemblies), built when `categories` is empty or names them
     # (the default: 800 beside 2200 assemblies; docs/probes.md, twenty-third stop).
     shape_families: ShapeFamilies = ShapeFamilies(blob=300, vessel=300, solid=200)

@@ -181,32 +181,9 @@ def test_lathe_part_is_a_surface_of_revolution_and_options_off_keep_assemblies()
     assert not np.array_equal(with_lathes.vertices.shape, default.vertices.shape) or \
         not np.allclose(with_lathes.vertices, default.vertices)
     # both options at 0 draw nothing extra: the assemblies of the default set stay byte for byte
-    again = procedural.make_object("assembly", 0, "assembly_0002", assembly_mirror_p=0.0, assembly_lathe_p=0.0,
-                                   assembly_aligned_p=0.0)
+    again = procedural.make_object("assembly", 0, "assembly_0002", assembly_mirror_p=0.0, assembly_lathe_p=0.0)
     assert np.array_equal(again.vertices, default.vertices)
     assert np.array_equal(again.visual.vertex_colors, default.visual.vertex_colors)
-
-
-def test_aligned_parts_are_the_same_primitives_turned_onto_the_axes():
-    assert len({m.round(6).tobytes() for m in procedural.AXIS_ALIGNED}) == 24
-    for m in procedural.AXIS_ALIGNED:  # signed permutations, proper rotations
-        assert np.allclose(np.abs(m).sum(axis=0), 1) and np.isclose(np.linalg.det(m), 1)
-    free_rng, aligned_rng = np.random.default_rng(3), np.random.default_rng(3)
-    free_turn = procedural.part_turn(free_rng)
-    aligned_turn = procedural.part_turn(aligned_rng, np.random.default_rng(7))
-    assert any(np.allclose(aligned_turn[:3, :3], m) for m in procedural.AXIS_ALIGNED)
-    assert not any(np.allclose(free_turn[:3, :3], m, atol=1e-3) for m in procedural.AXIS_ALIGNED)
-    assert free_rng.random() == aligned_rng.random()  # the shape's own generator drew the same
-    for k in range(10):  # a whole part: the same primitive, vertex for vertex, only turned
-        free = procedural.random_part(np.random.default_rng(k), 0).mesh.vertices
-        aligned = procedural.random_part(np.random.default_rng(k), 0, align_rng=np.random.default_rng(k)).mesh.vertices
-        u, _, vt = np.linalg.svd(aligned.T @ free)
-        assert np.allclose(aligned @ (u @ vt), free, atol=1e-9)
-    objects = [procedural.make_object("assembly", 0, f"assembly_{i:04d}", assembly_aligned_p=0.5) for i in range(40)]
-    default = [procedural.make_object("assembly", 0, f"assembly_{i:04d}") for i in range(40)]
-    changed = [not (o.vertices.shape == d.vertices.shape and np.allclose(o.vertices, d.vertices))
-               for o, d in zip(objects, default)]
-    assert 8 < sum(changed) < 32  # about half the assemblies drew aligned parts, the others kept their bytes
 
 
 def test_appearance_modes_keep_the_shape_and_colour_it_as_named():

@@ -258,23 +258,8 @@ def build_desk_fan(rng: Rng) -> list[Part]:
     return parts
 
 
-def axis_aligned_rotations() -> np.ndarray:
-    """(24, 3, 3): the rotations that map the coordinate axes onto themselves (signed permutations, det +1)."""
-    eye = np.eye(3)
-    signed = [np.diag(s) @ eye[list(p)] for p in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
-              for s in np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T]
-    return np.stack([m for m in signed if np.linalg.det(m) > 0])
-
-
-AXIS_ALIGNED = axis_aligned_rotations()
-
-
-def random_part(rng: Rng, slot: int, lathe_p: float = 0.0, align_rng: Rng | None = None) -> Part:
-    """One primitive of random kind, size and orientation, centred at the origin.
-
-    ``align_rng`` set: the part is turned by one of the 24 axis-aligned rotations it draws instead
-    (``rng`` draws the same as without, so the rest of the object stays as it was).
-    """
+def random_part(rng: Rng, slot: int, lathe_p: float = 0.0) -> Part:
+    """One primitive of random kind, size and orientation, centred at the origin."""
     kind = rng.integers(5)
     a, b, c = rng.uniform(0.08, 0.5, size=3)
     if lathe_p > 0 and rng.random() < lathe_p:
@@ -289,19 +274,9 @@ def random_part(rng: Rng, slot: int, lathe_p: float = 0.0, align_rng: Rng | None
         mesh = cone(a * 0.6, b + 0.1, [0, 0, -(b + 0.1) / 2])
     else:
         mesh = ring(a * 0.7, 0.02 + 0.05 * b, [0, 0, 0], arc=rng.uniform(np.pi, 2 * np.pi), facing=(1, 0, 0))
-    mesh.apply_transform(part_turn(rng, align_rng))
-    return Part(mesh, slot)
-
-
-def part_turn(rng: Rng, align_rng: Rng | None = None) -> np.ndarray:
-    """(4, 4) a part's orientation: uniform from ``rng``, or (``align_rng`` set) one of the 24 axis-aligned
-    rotations from ``align_rng``; ``rng`` draws the same either way."""
     axis = rng.normal(size=3)
-    turn = trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), axis / np.linalg.norm(axis))
-    if align_rng is not None:
-        turn = np.eye(4)
-        turn[:3, :3] = AXIS_ALIGNED[int(align_rng.integers(len(AXIS_ALIGNED)))]
-    return turn
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), axis / np.linalg.norm(axis)))
+    return Part(mesh, slot)
 
 
 def lathe(rng: Rng, radius: float, height: float) -> trimesh.Trimesh:
@@ -321,21 +296,20 @@ def mirrored(part: Part, plane_x: float) -> Part:
     return Part(trimesh.Trimesh(vertices, part.mesh.faces[:, ::-1], process=False), part.colour_slot)
 
 
-def build_assembly(rng: Rng, mirror_p: float = 0.0, lathe_p: float = 0.0, align_rng: Rng | None = None) -> list[Part]:
+def build_assembly(rng: Rng, mirror_p: float = 0.0, lathe_p: float = 0.0) -> list[Part]:
     """An open-ended family: 3 to 7 random primitives, each attached at a surface point of an earlier one.
 
     Not a real category: training diversity of shape and part layout that no fixed family gives.
     ``lathe_p``: each part is, with this probability, a random surface of revolution instead.
     ``mirror_p``: with this probability the assembly is made mirror-symmetric (most made objects
     are): reflected in a plane through it, halves joined. Both at 0 draw nothing extra, so the
-    assemblies stay as they were. ``align_rng`` set: every part axis-aligned (made objects' parts
-    mostly share their axes: furniture, boxes, bricks), drawn from it (see :func:`random_part`).
+    assemblies stay as they were.
     """
-    parts = [random_part(rng, 0, lathe_p, align_rng)]
+    parts = [random_part(rng, 0, lathe_p)]
     for i in range(1, int(rng.integers(3, 8))):
         anchor = parts[int(rng.integers(len(parts)))].mesh
         point = anchor.vertices[int(rng.integers(len(anchor.vertices)))]
-        part = random_part(rng, i, lathe_p, align_rng)
+        part = random_part(rng, i, lathe_p)
         part.mesh.apply_translation(point - part.mesh.vertices[int(rng.integers(len(part.mesh.vertices)))])
         parts.append(part)
     if mirror_p > 0 and rng.random() < mirror_p:
@@ -535,23 +509,15 @@ def part_colours(vertices: np.ndarray, slot: int, colours: np.ndarray, pattern: 
 
 
 def make_object(category: str, seed: int, object_id: str, assembly_mirror_p: float = 0.0,
-                assembly_lathe_p: float = 0.0, appearance: dict[str, float] | None = None,
-                assembly_aligned_p: float = 0.0) -> trimesh.Trimesh:
+                assembly_lathe_p: float = 0.0, appearance: dict[str, float] | None = None) -> trimesh.Trimesh:
     """Build, normalise (bbox centre at the origin, longest side 1) and colour one object.
-
-    ``assembly_aligned_p``: the chance that an assembly's parts are all axis-aligned, drawn from a
-    generator of its own (0 draws nothing: the assemblies keep their bytes).
 
     ``appearance``: weights of the :data:`APPEARANCES` modes (None: parts alone). The mode and its
     colours come from a generator of their own, so an object keeps its shape under any appearance.
     """
     rng = object_rng(seed, object_id)
     if category == "assembly":
-        align_rng = None
-        if assembly_aligned_p > 0:
-            aligned = np.random.default_rng([seed, stable_int(object_id), 2])
-            align_rng = aligned if aligned.random() < assembly_aligned_p else None
-        parts = build_assembly(rng, assembly_mirror_p, assembly_lathe_p, align_rng)
+        parts = build_assembly(rng, assembly_mirror_p, assembly_lathe_p)
     else:
         parts = {**CATEGORIES, **EXTRA_FAMILIES}[category](rng)
     lo = np.min([p.mesh.bounds[0] for p in parts], axis=0)

@@ -146,11 +146,11 @@ def index_external(obj: SourceObject, config: MeshesConfig) -> dict:
 
 
 def _build_procedural_object(task: tuple) -> dict:
-    """(category, index, seed, out_dir, assembly mirror p, assembly lathe p, appearance weights, assembly
-    aligned p) -> the object's GLB written and its index row."""
-    category, i, seed, out_dir, mirror_p, lathe_p, appearance, aligned_p = task
+    """(category, index, seed, out_dir, assembly mirror p, assembly lathe p, appearance weights) -> the object's
+    GLB written and its index row."""
+    category, i, seed, out_dir, mirror_p, lathe_p, appearance = task
     object_id = f"{category}_{i:04d}"
-    mesh = procedural.make_object(category, seed, object_id, mirror_p, lathe_p, appearance, aligned_p)
+    mesh = procedural.make_object(category, seed, object_id, mirror_p, lathe_p, appearance)
     path = out_dir / category / f"{object_id}.glb"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, mesh.export(file_type="glb"))
@@ -181,7 +181,7 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     appearance = None if all(w == 0 for name, w in weights.items() if name != "parts") else weights
     recoloured = set(config.appearance_categories) or {category for category, _ in jobs}
     tasks = [(category, i, config.seed, out_dir, config.assembly_mirror_p, config.assembly_lathe_p,
-              appearance if category in recoloured else None, config.assembly_aligned_p) for category, i in jobs]
+              appearance if category in recoloured else None) for category, i in jobs]
     workers = min(config.workers or os.cpu_count() or 1, max(1, len(tasks) // 8))  # a process pays its start-up
     progress = dict(total=len(tasks), desc="meshes", unit="obj", disable=None)
     if workers <= 1:
