@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 # train.compile=auto compiles runs of at least this many steps. On 2 CPU cores a compiled model
 # step takes about 0.83x an eager one (bench/model.py), the loader's share of a step not at all,
 # and a cold compile about 3 minutes: it pays back after roughly 6000 steps, so the default run
-# (7110) gains nothing it could count on. With one thread a compiled step was no faster.
+# (7110) gains nothing it could count on. With one thread a compiled step was no faster, nor was it in a
+# whole run of the 8128-step default (0.30 against 0.29 s a step; docs/probes.md, twenty-fifth stop).
 COMPILE_MIN_STEPS = 10_000
 
 
@@ -179,7 +180,8 @@ def compile_step(net: torch.nn.Module, cfg: TrainConfig, total_steps: int) -> to
     if cfg.compile == "never" or (cfg.compile == "auto" and total_steps < COMPILE_MIN_STEPS):
         return None
     log.info("compiling the training step (torch.compile, train.compile=%s): the first step takes about three "
-             "minutes on 2 CPU cores, every later one about 0.83x; train.compile=never runs it eagerly", cfg.compile)
+             "minutes on 2 CPU cores, every later one 0.83x to 1.05x an eager one; train.compile=never runs it "
+             "eagerly", cfg.compile)
     if torch.are_deterministic_algorithms_enabled():  # seed_everything set the eager flag only
         torch.use_deterministic_algorithms(True, warn_only=torch.is_deterministic_algorithms_warn_only_enabled())
     return torch.compile(net, dynamic=False)
