@@ -4,6 +4,7 @@
     plot     learning curves of several probes side by side
     profile  where a training step's time goes (loader, forward, backward, optimiser; top operators)
     confidence  which per-pair signals predict the error (logistic fits on validation, AUROC per set)
+    compare  two runs' errors on the same pairs: the difference per set, with a bootstrap interval over objects
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import importlib
 import sys
 
 COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile",
-            "confidence": "research.confidence_probe"}
+            "confidence": "research.confidence_probe", "compare": "research.compare_runs"}
 
 
 def main(argv: list[str] | None = None) -> int:
