@@ -185,6 +185,11 @@ class MeshSetSpec:
     objects_per_category: int = field(default=60, metadata={"min": 1, "max": 100_000})  # procedural
     seed: int = field(default=0, metadata={"min": 0})  # procedural: meshes.seed gives the same shapes
     appearance: AppearanceWeights = AppearanceWeights()  # procedural
+    # A set of few objects measures a model's difference mostly through its pairs' own noise (docs/probes.md,
+    # twenty-seventh stop): more views and pairs per object narrow it. None: render.views_per_object and
+    # pack.eval_pairs_per_object, as the main set.
+    views_per_object: int | None = field(default=None, metadata={"min": 2, "max": 10_000})
+    pairs_per_object: int | None = field(default=None, metadata={"min": 1, "max": 1_000_000})
 
     def __post_init__(self):
         if not re.fullmatch(r"[a-z][a-z0-9_]*", self.name) or self.name in ("test", "val", "train"):

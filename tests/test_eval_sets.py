@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import replace
 
 import pytest
 import torch
@@ -68,6 +69,22 @@ def test_evaluate_scores_each_set_as_its_own_section(built, tmp_path):
     import pyarrow.parquet as pq
     rows = pq.read_table(paths.predictions).to_pylist()
     assert sum(r["split"] == "plain_mugs" and r["method"] == "sacpose" for r in rows) == 12
+
+
+def test_a_set_may_name_its_own_views_and_pairs_per_object(built, tmp_path):
+    # one category: a set that is only scored needs no seen/unseen split
+    dense = {**SETS[0], "name": "dense_mugs", "categories": ["mug"], "views_per_object": 8, "pairs_per_object": 10}
+    sets = parse_params({"evaluate": {"mesh_sets": [SETS[0], dense]}}).evaluate.mesh_sets
+    params = replace(built["params"], evaluate=replace(built["params"].evaluate, mesh_sets=sets))
+    paths = eval_sets.EvalSetsPaths(out=tmp_path / "eval_sets", work=built["paths"].work)
+    manifests = eval_sets.run(params, paths)
+    rendered = json.loads((paths.work / "dense_mugs" / "views" / "manifest.json").read_text())
+    assert rendered["rows"] == 2 * 8 and rendered["views_per_object"] == 8  # the main set renders 4 an object
+    assert manifests["dense_mugs"]["counts"]["pairs"] == 2 * 10
+    assert manifests["dense_mugs"]["pack"]["eval_pairs_per_object"] == 10
+    assert manifests["plain_mugs"]["counts"] == built["manifests"]["plain_mugs"]["counts"]  # the others as before
+    with pytest.raises(Exception, match="views_per_object"):
+        parse_params({"evaluate": {"mesh_sets": [{**dense, "views_per_object": 1}]}})
 
 
 def test_a_missing_set_is_a_clear_error(built, tmp_path):

@@ -211,8 +211,9 @@ def discover(source: str) -> list[SourceObject]:
     raise MeshSetError(f"meshes.source: '{source}' is neither a folder nor a .csv manifest")
 
 
-def build_index(config: MeshesConfig, out_dir: Path) -> pa.Table:
-    """Index the configured mesh set; raises MeshSetError when fewer than 2 categories remain usable."""
+def build_index(config: MeshesConfig, out_dir: Path, min_categories: int = 2) -> pa.Table:
+    """Index the configured mesh set; raises MeshSetError when fewer than ``min_categories`` remain usable
+    (a seen/unseen split needs 2; a set that is only scored, ``evaluate.mesh_sets``, 1)."""
     if config.lvis_annotations is not None:
         from pipeline.meshsets.objaverse import LvisError
         from pipeline.formats.views_release import ViewsReleaseError, index_rows
@@ -233,7 +234,7 @@ def build_index(config: MeshesConfig, out_dir: Path) -> pa.Table:
     table = pa.Table.from_pylist(rows, schema=INDEX_SCHEMA)
     summarise(rows)
     usable = sorted({r["category"] for r in rows if r["status"] == "ok"})
-    if len(usable) < 2:
+    if len(usable) < min_categories:
         raise MeshSetError(f"meshes.source: '{config.source}' has {len(usable)} usable categories "
                            f"({', '.join(usable) or 'none'}); a seen/unseen split needs at least 2")
     return table

@@ -4,8 +4,8 @@
 
 Each set (a name and a source: the generator under other settings, the pinned development set
 ``pybullet_data``, a folder or a CSV manifest) is indexed and validated as the meshes stage does,
-rendered with the same ``render:`` settings and packed with the same ``pack:`` settings; every
-object is a test object. Writes ``OUT/<name>/test/`` (a packed split, what ``evaluate`` reads) and
+rendered with the same ``render:`` settings and packed with the same ``pack:`` settings (a set may
+name its own ``views_per_object`` and ``pairs_per_object``); every object is a test object. Writes ``OUT/<name>/test/`` (a packed split, what ``evaluate`` reads) and
 ``OUT/<name>/index.parquet`` and ``OUT/<name>/symmetries.json`` (each object's appearance
 symmetries, for the error up to them: ``pipeline.meshsets.symmetry``). The work folder keeps meshes, downloads and finished renders between
 runs, so an interrupted stage resumes and a new set renders alone.
@@ -30,9 +30,10 @@ from pipeline.files import write_atomic
 from pipeline.meshsets.loading import MeshSetError, load_normalized_parts
 from pipeline.meshsets.sources import build_index
 from pipeline.pairs.packing import PackError, ViewSource, load_backgrounds, pack_split
-from pipeline.params import MeshesConfig, MeshSetSpec, Params, ShapeFamilies
+from pipeline.params import MeshesConfig, MeshSetSpec, PackConfig, Params, ShapeFamilies
 from pipeline.rendering.run import render_index
 from pipeline.meshsets.symmetry import appearance_symmetries
+from render.config import RenderConfig
 
 log = logging.getLogger("pipeline.stages.eval_sets")
 SECTIONS = ("evaluate", "render", "pack")  # the params sections this stage reads (dvc.yaml: its params)
@@ -56,6 +57,17 @@ def meshes_config(spec: MeshSetSpec, work: Path) -> MeshesConfig:
     return MeshesConfig(source=spec.source)
 
 
+def set_render_pack(spec: MeshSetSpec, params: Params) -> tuple[RenderConfig, PackConfig]:
+    """The ``render:`` and ``pack:`` settings of one set: the main set's, with the set's own views and pairs
+    per object where it names them."""
+    render, pack = params.render, params.pack
+    if spec.views_per_object is not None:
+        render = replace(render, views_per_object=spec.views_per_object)
+    if spec.pairs_per_object is not None:
+        pack = replace(pack, eval_pairs_per_object=spec.pairs_per_object)
+    return render, pack
+
+
 def object_symmetries(rows: list[dict], objects: dict[str, str]) -> dict[str, list[list[float]]]:
     """{object id: its appearance symmetries as row-major 3x3 rotations (the identity first)}."""
     out = {}
@@ -70,13 +82,13 @@ def object_symmetries(rows: list[dict], objects: dict[str, str]) -> dict[str, li
 def build_set(spec: MeshSetSpec, params: Params, out: Path, work: Path) -> dict:
     """Index, render and pack one set; returns its test manifest."""
     set_work = work / spec.name
-    table = build_index(meshes_config(spec, work), set_work / "meshes")
+    table = build_index(meshes_config(spec, work), set_work / "meshes", min_categories=1)  # no split: one will do
     rows = [r for r in table.to_pylist() if r["status"] == "ok"]
     if spec.categories and spec.source != "procedural":
         rows = [r for r in rows if r["category"] in spec.categories]
     if not rows:
         raise MeshSetError(f"evaluate.mesh_sets {spec.name}: no usable object")
-    render = params.render
+    render, pack = set_render_pack(spec, params)
     if render.backend == "views_release":  # imported renders exist for the main set only: these are drawn
         log.info("%s: render.backend is views_release; rendering this set with pyrender", spec.name)
         render = replace(render, backend="pyrender")
@@ -88,8 +100,8 @@ def build_set(spec: MeshSetSpec, params: Params, out: Path, work: Path) -> dict:
     target = out / spec.name
     staging = out / f".{spec.name}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
-    test = pack_split("test", objects, ViewSource.open(set_work / "views"), params.pack, staging / "test",
-                      load_backgrounds(params.pack.background_dir), digest)
+    test = pack_split("test", objects, ViewSource.open(set_work / "views"), pack, staging / "test",
+                      load_backgrounds(pack.background_dir), digest)
     write_index(pa.Table.from_pylist(table.to_pylist(), schema=table.schema), staging / "index.parquet")
     write_atomic(staging / SYMMETRIES, (json.dumps(object_symmetries(rows, objects), indent=0) + "\n").encode())
     shutil.rmtree(target, ignore_errors=True)
