@@ -182,6 +182,8 @@ evaluate:
   mesh_sets:  # extra mesh sets scored without retraining (stage eval_sets), each a section of metrics/eval.json
     - name: dev_pybullet  # the development set: pybullet 3.2.7's bundled meshes (rocks, duck, bunny, lego, trays)
       source: pybullet_data
+      views_per_object: 24  # views rendered per object (absent: render.views_per_object)
+      pairs_per_object: 48  # test pairs per object (absent: pack.eval_pairs_per_object)
     - name: test_plain  # the unseen test objects again, one flat colour each (split.seed 0 draws these categories)
       source: procedural
       categories: [lamp, mug, teapot]
