@@ -6,7 +6,8 @@ differences OTHER - BASE on the pairs both scored, with a 95 % interval from a b
 objects: the pairs of one object are not independent (a hard object is hard from every view), so
 objects are what is resampled. An interval that straddles 0 says the two runs are not told apart
 by that set; it does not include what another training seed would move (rerun with
-``train.seed`` for that).
+``train.seed`` for that). ``--base-method canonical`` with the same run twice gives the model's gain over
+a baseline on the same pairs, with its interval.
 """
 from __future__ import annotations
 
@@ -65,8 +66,9 @@ def paired_difference(base: dict, other: dict, split: str, resamples: int = 2000
 
 
 def compare(base_run: Path, other_run: Path, method: str = "sacpose", resamples: int = 2000,
-            seed: int = 0) -> list[Difference]:
-    base, other = read_errors(base_run, method), read_errors(other_run, method)
+            seed: int = 0, base_method: str | None = None) -> list[Difference]:
+    """OTHER's ``method`` against BASE's ``base_method`` (default the same method) on every shared set."""
+    base, other = read_errors(base_run, base_method or method), read_errors(other_run, method)
     splits = sorted({k[0] for k in base} & {k[0] for k in other})
     results = [paired_difference(base, other, split, resamples, seed) for split in splits]
     return [r for r in results if r is not None]
@@ -77,15 +79,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("base", type=Path, help="the reference run's metrics folder or predictions.parquet")
     parser.add_argument("others", type=Path, nargs="+", help="runs compared against it")
     parser.add_argument("--method", default="sacpose", help="the method of the predictions compared")
+    parser.add_argument("--base-method", default=None,
+                        help="BASE's method, if another (e.g. `compare metrics metrics --base-method canonical`: the "
+                             "model's gain over a baseline on the same pairs, with its interval)")
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     parser.add_argument("--json", type=Path, help="also write the differences here")
     args = parser.parse_args(argv)
     report = {}
     for other in args.others:
-        rows = compare(args.base, other, args.method, args.resamples, args.seed)
+        rows = compare(args.base, other, args.method, args.resamples, args.seed, args.base_method)
         report[str(other)] = [asdict(r) for r in rows]
-        print(f"{other} against {args.base} ({args.method}, mAE deg):")
+        against = f"{args.base_method} of " if args.base_method else ""
+        print(f"{other} ({args.method}) against {against}{args.base} (mAE deg):")
         for r in rows:
             print(f"  {r.split:<14} {r.base_mae_deg:6.2f} -> {r.other_mae_deg:6.2f}  {r.mean_difference_deg:+.2f} "
                   f"[{r.low_deg:+.2f}, {r.high_deg:+.2f}]  ({r.pairs} pairs, {r.objects} objects)")

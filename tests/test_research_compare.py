@@ -54,3 +54,22 @@ def test_runs_of_different_packs_or_methods_are_refused(tmp_path, capsys):
         compare(base, tmp_path / "missing")
     assert main([str(base), str(base), "--json", str(tmp_path / "out.json")]) == 0
     assert "+0.00 [+0.00, +0.00]" in capsys.readouterr().out
+
+
+def test_a_model_against_a_baseline_of_the_same_run(tmp_path):
+    objects = np.repeat([f"o{i}" for i in range(20)], 6)
+    rng = np.random.default_rng(1)
+    model = rng.uniform(0, 60, len(objects))
+    baseline = model + 20.0 + rng.normal(0, 4, len(objects))  # the baseline 20 deg worse on the same pairs
+    n = len(objects)
+    folder = tmp_path / "run"
+    folder.mkdir()
+    pq.write_table(pa.table({"split": ["dev"] * 2 * n, "method": ["sacpose"] * n + ["canonical"] * n,
+                             "pair_id": list(range(n)) * 2, "object_id": list(objects) * 2,
+                             "error_deg": [float(e) for e in np.concatenate([model, baseline])]}),
+                   folder / "predictions.parquet")
+    (row,) = compare(folder, folder, base_method="canonical")
+    assert row.mean_difference_deg == pytest.approx(np.mean(model - baseline))
+    assert row.high_deg < -15.0 and row.low_deg > -25.0
+    (same,) = compare(folder, folder)  # without it: the run against itself
+    assert same.mean_difference_deg == 0.0
