@@ -298,6 +298,7 @@ stages:
       - pipeline/formats/real_views.py
       - pipeline/inert.py
       - pipeline/meshsets/__init__.py
+      - pipeline/meshsets/procedural.py
       - pipeline/meshsets/symmetry.py
       - pipeline/pairs/__init__.py
       - pipeline/pairs/augment.py
@@ -333,6 +334,12 @@ stages:
       - sacpose/training.py
     params:
       - evaluate
+      # the embedded set's looks, for the validation pairs per appearance mode (per_look)
+      - meshes.source
+      - meshes.lvis_annotations
+      - meshes.seed
+      - meshes.appearance
+      - meshes.appearance_categories
       - pack.seed
       - train.batch_size
       - train.device

@@ -216,7 +216,7 @@ class EvaluateConfig:
     co3d: Co3dConfig = Co3dConfig()
     # Extra mesh sets scored without retraining (stage mesh_sets renders and packs them with render: and pack:).
     mesh_sets: tuple[MeshSetSpec, ...] = (
-        MeshSetSpec("dev_pybullet", "pybullet_data"),
+        MeshSetSpec("dev_pybullet", "pybullet_data", views_per_object=24, pairs_per_object=48),
         MeshSetSpec("test_plain", "procedural", categories=("lamp", "mug", "teapot"),
                     appearance=AppearanceWeights(parts=0.0, plain=1.0)))
 

@@ -112,7 +112,9 @@ def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_i
     torch.manual_seed(0)
     save_model(tmp_path / "model.pt", SACPose(TINY, TINY_LOSS).eval(), tiny_params_sections())
     # each split its own baselines (evaluate.val_baselines: the default leaves SIFT to the test pairs)
-    params = parse_params({"evaluate": {"baselines": ["identity", "canonical"], "val_baselines": ["identity"], "mesh_sets": []}})
+    looks = {"appearance": {"parts": 0.5, "plain": 0.5}, "appearance_categories": ["alpha", "beta", "gamma"]}
+    params = parse_params({"evaluate": {"baselines": ["identity", "canonical"], "val_baselines": ["identity"], "mesh_sets": []},
+                           "meshes": looks})
     paths = evaluate.EvaluatePaths(packed["shards"], tmp_path / "model.pt", tmp_path / "eval.json",
                                    tmp_path / "headline.json", tmp_path / "breakdown.json", tmp_path / "predictions.parquet", tmp_path / "plots",
                                    tmp_path / "eval_sets")
@@ -126,7 +128,21 @@ def test_the_metrics_file_holds_headline_numbers_and_the_breakdown_goes_beside_i
             # the model's confidence is scored beside its errors (AUROC here, reliability bins in the breakdown)
             scored = ["auroc30"] if method == "sacpose" else []
             assert list(summary) == ["pairs", "mae_deg", "median_deg", "acc15", "acc30"] + scored
-            assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs"} | (
+            assert set(breakdown[split][method]) == {"per_category", "per_angle_bin", "fallback_pairs", "per_look"} | (
                 {"reliability30"} if scored else set())
             per_category = breakdown[split][method]["per_category"]
             assert sum(c["pairs"] for c in per_category.values()) == summary["pairs"]
+    # the pairs per look the generator drew for each object (meshes.appearance): every pair counted once, its
+    # error in its object's look
+    import pyarrow.parquet as pq
+    from pipeline.meshsets.procedural import object_look
+    rows = [r for r in pq.read_table(paths.predictions).to_pylist() if r["method"] == "sacpose"]
+    expected = {}
+    for r in rows:
+        look = object_look(0, r["object_id"], r["category"], params.meshes.appearance.as_dict(), ("alpha", "beta", "gamma"))
+        expected.setdefault((r["split"], look), []).append(r["error_deg"])
+    got = {(split, look): v for split in report for look, v in breakdown[split]["sacpose"]["per_look"].items()}
+    assert set(got) == set(expected)
+    for key, errors in expected.items():
+        assert got[key]["pairs"] == len(errors) and got[key]["mae_deg"] == pytest.approx(np.mean(errors))
+    assert {look for _, look in got} == {"parts", "plain"}

@@ -251,3 +251,24 @@ def test_appearance_categories_recolour_only_the_named_categories(tmp_path):
             np.testing.assert_array_equal(after[object_id], original)
         else:  # named: one flat colour each
             assert len(np.unique(after[object_id], axis=0)) == 1 < len(np.unique(original, axis=0))
+
+
+def test_object_look_names_the_look_the_built_object_has(tmp_path):
+    """What evaluate breaks the validation pairs down by must be what the generator built: plain objects
+    one flat colour, the others not; categories outside appearance_categories the parts colouring."""
+    from pipeline.meshsets.sources import build_procedural
+    from pipeline.params import AppearanceWeights
+
+    config = MeshesConfig(categories=("mug", "assembly"), objects_per_category=2, assemblies=16, workers=1,
+                          appearance=AppearanceWeights(parts=0.3, plain=0.4, textured=0.3),
+                          appearance_categories=("assembly",))
+    looks = set()
+    for row in build_procedural(config, tmp_path):
+        look = procedural.object_look(config.seed, row["object_id"], row["category"], config.appearance.as_dict(),
+                                      config.appearance_categories)
+        flat = len(np.unique(load_normalized_mesh(row["mesh_path"]).visual.vertex_colors, axis=0)) == 1
+        assert flat == (look == "plain"), (row["object_id"], look)
+        if row["category"] == "mug":
+            assert look == "parts"
+        looks.add(look)
+    assert looks == {"parts", "plain", "textured"}

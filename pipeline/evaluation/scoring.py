@@ -19,7 +19,8 @@ from tqdm import tqdm
 
 from pipeline.pairs.loader import CANONICAL, PairDataset, make_loader
 from pipeline.pairs.shards import decode_view
-from pipeline.params import Params
+from pipeline.meshsets.procedural import object_look
+from pipeline.params import MeshesConfig, Params
 from sacpose.baselines import SiftBaseline
 from sacpose.confidence import Calibration, auroc, reliability
 from sacpose.geometry import angular_error_deg
@@ -83,6 +84,22 @@ def symmetry_breakdown(split_dir: Path, rows: list[dict], params: Params) -> dic
                                                R_ref[index[r["pair_id"]]], symmetries[r["object_id"]]) for r in mine])
         out[method] = {**summarise_errors(errors, thresholds),
                        "per_category": per_group(errors, [r["category"] for r in mine], thresholds)}
+    return out
+
+
+def per_look(rows: list[dict], meshes: MeshesConfig, thresholds: Sequence[float]) -> dict:
+    """Per method, the embedded set's pairs per appearance mode its generator drew (parts, plain, ...): how
+    the model does on plain or textured objects of the training families, from the validation pairs alone."""
+    looks = {}
+    for row in rows:
+        if row["object_id"] not in looks:
+            looks[row["object_id"]] = object_look(meshes.seed, row["object_id"], row["category"],
+                                                  meshes.appearance.as_dict(), meshes.appearance_categories)
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        out[method] = per_group(np.array([r["error_deg"] for r in mine]), [looks[r["object_id"]] for r in mine],
+                                thresholds)
     return out
 
 

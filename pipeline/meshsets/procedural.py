@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import colorsys
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
@@ -489,6 +489,33 @@ def appearance_draws(rng: Rng, weights: dict[str, float]) -> dict:
     return draws
 
 
+def draw_look(seed: int, object_id: str, appearance: dict[str, float] | None) -> dict | None:
+    """The appearance an object draws from ``appearance``'s weights (:func:`appearance_draws`); None: parts,
+    the original colouring, which draws nothing more."""
+    if appearance and any(w > 0 for name, w in appearance.items() if name != "parts"):
+        return appearance_draws(np.random.default_rng([seed, stable_int(object_id), 1]), appearance)
+    return None
+
+
+def appearance_for(category: str, weights: dict[str, float], appearance_categories: Sequence[str]) -> dict | None:
+    """The appearance weights an object of ``category`` draws from (``meshes.appearance``); None: parts alone
+    (the original colouring draws nothing more, so the set keeps its bytes), or a category outside
+    ``meshes.appearance_categories`` when that names any."""
+    if all(w == 0 for name, w in weights.items() if name != "parts"):
+        return None
+    if appearance_categories and category not in appearance_categories:
+        return None
+    return weights
+
+
+def object_look(seed: int, object_id: str, category: str, weights: dict[str, float],
+                appearance_categories: Sequence[str]) -> str:
+    """The appearance mode (parts, single, plain, two_tone, textured) the generator draws for an object of
+    the embedded set (``meshes.seed``, ``meshes.appearance``, ``meshes.appearance_categories``)."""
+    look = draw_look(seed, object_id, appearance_for(category, weights, appearance_categories))
+    return "parts" if look is None else look["mode"]
+
+
 def to_rgba(rgb: np.ndarray) -> np.ndarray:
     rgba = np.concatenate([np.clip(rgb, 0, 1) * 255, np.full((len(rgb), 1), 255.0)], axis=1)
     return np.round(rgba).astype(np.uint8)
@@ -528,9 +555,7 @@ def make_object(category: str, seed: int, object_id: str, assembly_mirror_p: flo
     tint_dir = _unit(np.cross(shade_dir, _unit(rng.normal(size=3))))  # never parallel to shade_dir
     pattern = {"shade_dir": shade_dir, "tint_dir": tint_dir, "tint": np.asarray(colorsys.hsv_to_rgb(rng.random(), 0.8, 1.0)),
                "stripe_dir": _unit(rng.normal(size=3)), "stripe_freq": rng.uniform(4, 8)}
-    look = None
-    if appearance and any(w > 0 for name, w in appearance.items() if name != "parts"):
-        look = appearance_draws(np.random.default_rng([seed, stable_int(object_id), 1]), appearance)
+    look = draw_look(seed, object_id, appearance)
     slots = sorted({p.colour_slot for p in parts})
     accent_parts = set() if look is None else {s for s in slots[1:] if
                                                stable_int(f"{object_id}/{s}") % 1000 < 1000 * look["accent_p"]}

@@ -176,12 +176,9 @@ def build_procedural(config: MeshesConfig, out_dir: Path) -> list[dict]:
     counts = family_counts(config)
     jobs = [(c, i) for c in categories for i in range(config.objects_per_category)]
     jobs += [(family, i) for family in families for i in range(counts[family])]
-    # parts alone passes None: the original colouring draws nothing more, so the set keeps its bytes
-    weights = config.appearance.as_dict()
-    appearance = None if all(w == 0 for name, w in weights.items() if name != "parts") else weights
-    recoloured = set(config.appearance_categories) or {category for category, _ in jobs}
     tasks = [(category, i, config.seed, out_dir, config.assembly_mirror_p, config.assembly_lathe_p,
-              appearance if category in recoloured else None) for category, i in jobs]
+              procedural.appearance_for(category, config.appearance.as_dict(), config.appearance_categories))
+             for category, i in jobs]
     workers = min(config.workers or os.cpu_count() or 1, max(1, len(tasks) // 8))  # a process pays its start-up
     progress = dict(total=len(tasks), desc="meshes", unit="obj", disable=None)
     if workers <= 1:

@@ -30,10 +30,10 @@ from pipeline.cli import path_field, run_stage
 from pipeline.params import Params
 from sacpose.checkpoint import load_model
 from sacpose.training import resolve_device
-from pipeline.evaluation.scoring import MODEL_NAME, at_a_glance, evaluate_split, headline, symmetry_breakdown
+from pipeline.evaluation.scoring import MODEL_NAME, at_a_glance, evaluate_split, headline, per_look, symmetry_breakdown
 
 log = logging.getLogger("pipeline.stages.evaluate")
-SECTIONS = ("evaluate", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
+SECTIONS = ("evaluate", "meshes", "pack", "train")  # the params sections this stage reads (dvc.yaml: its params)
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,9 @@ def run(params: Params, paths: EvaluatePaths) -> dict:
         report[split], breakdown[split], curves, split_rows = evaluate_split(paths.shards / split, models, params,
                                                                              device, baselines)
         rows += split_rows
+        if params.meshes.source == "procedural" and params.meshes.lvis_annotations is None:
+            for method, by_look in per_look(split_rows, params.meshes, params.evaluate.thresholds_deg).items():
+                breakdown[split][method]["per_look"] = by_look
         write_plots(split, curves, paths.plots, params.evaluate.angle_bin_deg)
         for method, summary in report[split].items():
             log.info("%s %-8s pairs %d  mAE %.1f  med %.1f  Acc@15 %.3f  Acc@30 %.3f", split, method,
