@@ -5,6 +5,7 @@
     profile  where a training step's time goes (loader, forward, backward, optimiser; top operators)
     confidence  which per-pair signals predict the error (logistic fits on validation, AUROC per set)
     compare  two runs' errors on the same pairs: the difference per set, with a bootstrap interval over objects
+    errors   what kind of wrong a run's answers are: error bands per set, and whether the large ones are in-plane turns
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import importlib
 import sys
 
 COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile",
-            "confidence": "research.confidence_probe", "compare": "research.compare_runs"}
+            "confidence": "research.confidence_probe", "compare": "research.compare_runs",
+            "errors": "research.error_modes"}
 
 
 def main(argv: list[str] | None = None) -> int:
