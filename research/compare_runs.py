@@ -66,11 +66,22 @@ def paired_difference(base: dict, other: dict, split: str, resamples: int = 2000
 
 
 def compare(base_run: Path, other_run: Path, method: str = "sacpose", resamples: int = 2000,
-            seed: int = 0, base_method: str | None = None) -> list[Difference]:
-    """OTHER's ``method`` against BASE's ``base_method`` (default the same method) on every shared set."""
+            seed: int = 0, base_method: str | None = None, skipped: list[str] | None = None) -> list[Difference]:
+    """OTHER's ``method`` against BASE's ``base_method`` (default the same method) on every shared set.
+
+    A set whose pairs name different objects in the two runs (another pack: e.g. a probe that changed the
+    training families draws other validation objects) is an error, or, given a ``skipped`` list, left out
+    and named there, so the sets the runs do share are still compared."""
     base, other = read_errors(base_run, base_method or method), read_errors(other_run, method)
     splits = sorted({k[0] for k in base} & {k[0] for k in other})
-    results = [paired_difference(base, other, split, resamples, seed) for split in splits]
+    results = []
+    for split in splits:
+        try:
+            results.append(paired_difference(base, other, split, resamples, seed))
+        except ValueError:
+            if skipped is None:
+                raise
+            skipped.append(split)
     return [r for r in results if r is not None]
 
 
@@ -88,13 +99,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     report = {}
     for other in args.others:
-        rows = compare(args.base, other, args.method, args.resamples, args.seed, args.base_method)
+        skipped: list[str] = []
+        rows = compare(args.base, other, args.method, args.resamples, args.seed, args.base_method, skipped)
         report[str(other)] = [asdict(r) for r in rows]
         against = f"{args.base_method} of " if args.base_method else ""
         print(f"{other} ({args.method}) against {against}{args.base} (mAE deg):")
         for r in rows:
             print(f"  {r.split:<14} {r.base_mae_deg:6.2f} -> {r.other_mae_deg:6.2f}  {r.mean_difference_deg:+.2f} "
                   f"[{r.low_deg:+.2f}, {r.high_deg:+.2f}]  ({r.pairs} pairs, {r.objects} objects)")
+        for split in skipped:
+            print(f"  {split:<14} not compared: the runs' pairs name different objects (different packs)")
     if args.json:
         args.json.write_text(json.dumps(report, indent=1) + "\n")
     return 0

@@ -73,3 +73,22 @@ def test_a_model_against_a_baseline_of_the_same_run(tmp_path):
     assert row.high_deg < -15.0 and row.low_deg > -25.0
     (same,) = compare(folder, folder)  # without it: the run against itself
     assert same.mean_difference_deg == 0.0
+
+
+def test_the_command_compares_the_sets_two_packs_share_and_names_the_others(tmp_path, capsys):
+    objects = ["a", "a", "b", "b"]
+    base = write_run(tmp_path / "a", [10, 20, 30, 40], objects)
+    other = write_run(tmp_path / "b", [12, 22, 32, 42], objects)
+    for run, val_objects in ((base, objects), (other, ["c", "c", "d", "d"])):  # another pack's validation objects
+        table = pq.read_table(run / "predictions.parquet")
+        val = pa.table({"split": ["val"] * 4, "method": ["sacpose"] * 4, "pair_id": list(range(4)),
+                        "object_id": val_objects, "error_deg": [5.0, 6.0, 7.0, 8.0]})
+        pq.write_table(pa.concat_tables([table, val]), run / "predictions.parquet")
+    with pytest.raises(ValueError, match="different objects"):
+        compare(base, other)
+    skipped = []
+    (row,) = compare(base, other, skipped=skipped)
+    assert (row.split, row.mean_difference_deg, skipped) == ("test", pytest.approx(2.0), ["val"])
+    assert main([str(base), str(other)]) == 0
+    out = capsys.readouterr().out
+    assert "+2.00" in out and "val            not compared" in out
