@@ -13,8 +13,6 @@ meshes:  # mesh set to index: "procedural" (embedded), a folder ROOT/<category>/
     blob: 300  # deformed spheres: stones, fruit, gourds
     vessel: 300  # surfaces of revolution with handles, spouts, lids: bottles, vases, jugs
     solid: 200  # superquadrics: rounded boxes, cushions, capsules
-    extrusion: 0  # outlines extruded and bevelled: tiles, bricks, coasters, lids
-    shell: 0  # open thin-walled containers: trays, bowls, plates, open boxes
   appearance:  # weights of the procedural objects' appearance modes, one drawn per object
     parts: 0.5  # each part its own palette colour, with two gradients and stripes
     single: 0.1  # one palette colour for the object, gradients and stripes kept

@@ -49,11 +49,9 @@ class ShapeFamilies:
     blob: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # deformed spheres: stones, fruit, gourds
     vessel: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # surfaces of revolution, handles, spouts
     solid: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # superquadrics: rounded boxes, cushions
-    extrusion: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # bevelled slabs: tiles, bricks, lids
-    shell: int = field(default=0, metadata={"min": 0, "max": 1_000_000})  # open thin walls: trays, bowls, boxes
 
     def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in ("blob", "vessel", "solid", "extrusion", "shell")}
+        return {name: getattr(self, name) for name in ("blob", "vessel", "solid")}
 
 
 @dataclass(frozen=True)
@@ -252,20 +250,6 @@ class Params:
     train: TrainConfig = TrainConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
     gate: GateConfig = GateConfig()
-
-    def __post_init__(self):
-        # A family is training diversity, not a category: one the split could hold out would make the
-        # unseen-category test a test on assemblies or trays.
-        if self.meshes.source != "procedural":
-            return
-        counts = {"assembly": self.meshes.assemblies, **self.meshes.shape_families.as_dict()}
-        named = set(self.meshes.categories)
-        loose = [name for name, count in counts.items() if count > 0 and (not named or name in named)
-                 and name not in self.split.train_only_categories]
-        if loose:
-            raise ValueError(f"meshes builds the training families {', '.join(loose)}, which "
-                             f"split.train_only_categories ({', '.join(self.split.train_only_categories) or 'empty'}) "
-                             "does not list: add them there, or set their counts to 0")
 
 
 def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:

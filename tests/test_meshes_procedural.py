@@ -209,7 +209,7 @@ def test_appearance_modes_keep_the_shape_and_colour_it_as_named():
     assert modes == {True, False}
 
 
-@pytest.mark.parametrize("family", ["blob", "vessel", "solid", "extrusion", "shell"])
+@pytest.mark.parametrize("family", ["blob", "vessel", "solid"])
 def test_shape_families_are_normalised_closed_enough_and_vary(family):
     meshes = [procedural.make_object(family, 0, f"{family}_{i:04d}") for i in range(4)]
     for mesh in meshes:
@@ -272,28 +272,3 @@ def test_object_look_names_the_look_the_built_object_has(tmp_path):
             assert look == "parts"
         looks.add(look)
     assert looks == {"parts", "plain", "textured"}
-
-
-def test_a_swept_outline_is_a_closed_solid_of_the_outline_times_the_profile():
-    square = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # area 4, counter-clockwise
-    slab = procedural.swept_outline(square, np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.3], [0.0, 0.3]]))
-    assert slab.is_watertight and slab.is_winding_consistent
-    assert slab.volume == pytest.approx(4 * 0.3)
-    # clockwise outline or profile: the same solid, its faces turned outward
-    flipped = procedural.swept_outline(square[::-1], np.array([[0.0, 0.3], [1.0, 0.3], [1.0, 0.0], [0.0, 0.0]]))
-    assert flipped.volume == pytest.approx(4 * 0.3)
-    # a wall profile (out along the floor, up, back down inside): an open box, hollow above its floor
-    tray = procedural.swept_outline(square, np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.3], [0.9, 0.3],
-                                                      [0.9, 0.05], [0.0, 0.05]]))
-    assert tray.is_watertight and tray.volume == pytest.approx(4 * 0.3 - 4 * 0.81 * 0.25)
-    on_axis = tray.vertices[np.all(tray.vertices[:, :2] == 0, axis=1)]
-    assert sorted(on_axis[:, 2]) == [0.0, 0.05]  # one vertex under the floor, one on it: no lid
-
-
-@pytest.mark.parametrize("family", ["extrusion", "shell"])
-def test_extrusions_and_shells_are_closed_outward_facing_bodies(family):
-    bodies = [procedural.EXTRA_FAMILIES[family](procedural.object_rng(0, f"{family}_{i:04d}"))[0].mesh
-              for i in range(12)]
-    assert all(b.is_watertight and b.is_winding_consistent and b.volume > 0 for b in bodies)
-    hollow = [b.volume < 0.6 * b.convex_hull.volume for b in bodies]
-    assert all(hollow) if family == "shell" else not any(hollow)  # open containers; slabs are full

@@ -173,15 +173,3 @@ def test_overrides_are_the_inverse_of_a_profiles_overrides_and_reject_unknown_ke
     assert params_with_overrides(["train.lr=3e-4"], repo_root / "params.yaml").train.lr == 3e-4
     with pytest.raises(ParamsError, match=r"with -S: train.lr: -1.0 is below the minimum"):
         params_with_overrides(["train.lr=-1"], repo_root / "params.yaml")
-
-
-def test_a_training_family_the_split_could_hold_out_is_refused():
-    with pytest.raises(ParamsError, match=r"training families shell, which split.train_only_categories"):
-        parse_params({"meshes": {"shape_families": {"shell": 5}}}, "params.yaml")
-    keep_out = {"train_only_categories": ["assembly", "blob", "vessel", "solid", "shell"]}
-    assert parse_params({"meshes": {"shape_families": {"shell": 5}}, "split": keep_out}).meshes.shape_families.shell == 5
-    # a family not built (count 0, or not among meshes.categories) and a folder of meshes need nothing
-    assert parse_params({"meshes": {"assemblies": 0, "shape_families": {"shell": 0}},
-                         "split": {"train_only_categories": []}}).split.train_only_categories == ()
-    assert parse_params({"meshes": {"categories": ["mug", "chair"]}, "split": {"train_only_categories": []}})
-    assert parse_params({"meshes": {"source": "meshsets/mine"}, "split": {"train_only_categories": []}})

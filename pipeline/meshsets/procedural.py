@@ -391,100 +391,6 @@ def build_solid(rng: Rng) -> list[Part]:
     return parts
 
 
-def star_outline(rng: Rng, n: int = 48) -> np.ndarray:
-    """A closed outline (n, 2), star-shaped about the origin, radius at most 1, counter-clockwise: a
-    rounded rectangle (superellipse), a rounded polygon of 3 to 8 sides, or a wobbly closed curve."""
-    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    kind = int(rng.integers(3))
-    if kind == 0:  # |x / a|^p + |y / b|^p = 1: a card, a brick, a phone, a tray's rim
-        p, b = rng.uniform(2.5, 10.0), rng.uniform(0.3, 1.0)
-        radius = (np.abs(np.cos(theta)) ** p + np.abs(np.sin(theta) / b) ** p) ** (-1.0 / p)
-    elif kind == 1:  # a regular polygon, its corners rounded by mixing in a circle
-        sides, phase = int(rng.integers(3, 9)), rng.uniform(0, 2 * np.pi)
-        sector = np.mod(theta + phase, 2 * np.pi / sides) - np.pi / sides
-        radius = np.cos(np.pi / sides) / np.cos(sector)
-        radius = radius + rng.uniform(0.0, 0.5) * (1.0 - radius)
-    else:  # a few low harmonics: a pebble-like or leaf-like flat outline
-        radius = np.ones(n)
-        for k in range(2, 6):
-            radius += rng.uniform(0.0, 0.12) * np.sin(k * theta + rng.uniform(0, 2 * np.pi))
-    radius = radius / radius.max()
-    return np.column_stack([radius * np.cos(theta), radius * np.sin(theta)])
-
-
-def swept_outline(outline: np.ndarray, profile: np.ndarray) -> trimesh.Trimesh:
-    """A closed surface: ``outline`` (N, 2) scaled by each profile point's fraction f at its height z.
-
-    ``profile`` (M, 2) of (f, z) runs counter-clockwise in the (f, z) half-plane from the axis (f = 0)
-    back to the axis; points with f = 0 become one vertex on the axis (a cap's fan centre). A lathe
-    of a star-shaped outline: an extrusion for a rectangle profile, a tray or bowl for a wall profile.
-    """
-    n = len(outline)
-    vertices, rows = [], []
-    for f, z in profile:
-        if f == 0.0:
-            rows.append([len(vertices)] * n)
-            vertices.append([0.0, 0.0, z])
-        else:
-            rows.append(list(range(len(vertices), len(vertices) + n)))
-            vertices.extend(np.column_stack([f * outline, np.full(n, z)]).tolist())
-    faces = []
-    for lower, upper in zip(rows[:-1], rows[1:]):
-        for j in range(n):
-            k = (j + 1) % n
-            a, b, c, d = lower[j], lower[k], upper[k], upper[j]
-            faces += [tri for tri in ([a, b, c], [a, c, d]) if len(set(tri)) == 3]
-    mesh = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-def build_extrusion(rng: Rng) -> list[Part]:
-    """A flat outline extruded, its edges bevelled (a card, a brick, a coaster, a tile, a puck), now and
-    then with studs on top (a toy brick) or a knob (a lid)."""
-    outline = star_outline(rng) * rng.uniform(0.3, 0.5)
-    height = rng.uniform(0.04, 0.5)
-    bevel = rng.uniform(0.0, 0.3) * min(height / 2, 0.1)
-    inset = 1.0 - bevel / max(float(np.linalg.norm(outline, axis=1).min()), 1e-3)
-    profile = np.array([[0.0, 0.0], [inset, 0.0], [1.0, bevel], [1.0, height - bevel], [inset, height], [0.0, height]])
-    parts = [Part(swept_outline(outline, profile), 0)]
-    reach = 0.6 * float(np.linalg.norm(outline, axis=1).min())
-    if rng.random() < 0.3:  # studs on a grid inside the outline
-        rows, cols = int(rng.integers(1, 3)), int(rng.integers(2, 5))
-        radius = reach / (2.5 * max(rows, cols))
-        for x in np.linspace(-reach, reach, cols) * 0.8:
-            for y in np.linspace(-reach, reach, rows) * (0.8 if rows > 1 else 0.0):
-                parts.append(Part(rod([x, y, height - 0.01], [x, y, height + radius], radius), 1))
-    elif rng.random() < 0.3:  # a knob or handle off centre
-        x = rng.uniform(-0.5, 0.5) * reach
-        parts.append(Part(rod([x, 0, height - 0.01], [x, 0, height + rng.uniform(0.03, 0.15)],
-                              rng.uniform(0.02, 0.08)), 1))
-    return parts
-
-
-def build_shell(rng: Rng) -> list[Part]:
-    """An open thin-walled container (a tray, a bowl, a plate, a basket, an open box), sometimes with
-    two handles on its rim."""
-    outline = star_outline(rng) * rng.uniform(0.3, 0.5)
-    height = rng.uniform(0.05, 0.5)
-    wall = rng.uniform(0.015, 0.05) / max(float(np.linalg.norm(outline, axis=1).min()), 1e-3)
-    floor = rng.uniform(0.2, 1.0)  # the floor's share of the rim's size: a bowl's foot to a tray's base
-    heights = np.linspace(0.0, height, 5)[1:]
-    outer = floor + (1.0 - floor) * (heights / height) ** rng.uniform(0.4, 1.5)  # the wall's flare
-    thickness = min(wall * 0.5, height / 4)
-    profile = np.vstack([[[0.0, 0.0], [floor, 0.0]], np.column_stack([outer, heights]),
-                         np.column_stack([np.maximum(outer[::-1] - wall, 0.05), np.maximum(heights[::-1], thickness)]),
-                         [[max(floor - wall, 0.05), thickness], [0.0, thickness]]])
-    parts = [Part(swept_outline(outline, profile), 0)]
-    if rng.random() < 0.3:  # half rings standing out of the wall where the outline crosses the x axis
-        size = rng.uniform(0.03, 0.08)
-        for rim_x, side in ((outline[0][0], 1.0), (outline[len(outline) // 2][0], -1.0)):
-            parts.append(Part(ring(size, rng.uniform(0.01, 0.025), [0.95 * rim_x, 0, max(height - size, size)],
-                                   axis=(0, 1, 0), arc=np.pi, facing=(side, 0, 0)), 1))
-    return parts
-
-
 CATEGORIES: dict[str, Callable[[Rng], list[Part]]] = {
     "airplane": build_airplane, "bench": build_bench, "car": build_car, "chair": build_chair,
     "desk_fan": build_desk_fan, "guitar": build_guitar, "hammer": build_hammer, "lamp": build_lamp,
@@ -493,8 +399,7 @@ CATEGORIES: dict[str, Callable[[Rng], list[Part]]] = {
 # Families that are not object categories: built only when ``meshes.assemblies`` asks for them.
 # Their counts: ``meshes.assemblies`` and ``meshes.shape_families``.
 EXTRA_FAMILIES: dict[str, Callable[[Rng], list[Part]]] = {"assembly": build_assembly, "blob": build_blob,
-                                                          "vessel": build_vessel, "solid": build_solid,
-                                                          "extrusion": build_extrusion, "shell": build_shell}
+                                                          "vessel": build_vessel, "solid": build_solid}
 
 
 # --- appearance ----------------------------------------------------------------------------
