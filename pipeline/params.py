@@ -93,6 +93,15 @@ class MeshesConfig:
     # `objects_per_category` and `seed` choose its uids, and render.backend must be views_release.
     lvis_annotations: str | None = None
 
+    def training_families(self) -> dict[str, int]:
+        """The procedural set's train-only families this section builds (assemblies and shape families with a
+        count, where ``categories`` is empty or names them) -> their object counts; {} for any other source."""
+        if self.source != "procedural" or self.lvis_annotations is not None:
+            return {}
+        counts = {"assembly": self.assemblies, **self.shape_families.as_dict()}
+        return {family: count for family, count in counts.items()
+                if count > 0 and (not self.categories or family in self.categories)}
+
 
 @dataclass(frozen=True)
 class SplitConfig:
@@ -250,6 +259,15 @@ class Params:
     train: TrainConfig = TrainConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
     gate: GateConfig = GateConfig()
+
+    def __post_init__(self):
+        loose = {family: count for family, count in self.meshes.training_families().items()
+                 if family not in self.split.train_only_categories and family not in self.split.test_categories}
+        if loose:
+            named = ", ".join(f"{family} ({count} objects)" for family, count in loose.items())
+            raise ValueError(f"meshes builds the training families {named}, which split.train_only_categories does "
+                             "not list: the split could draw them as unseen test categories. Add them to "
+                             "split.train_only_categories (or name them in split.test_categories to test on them)")
 
 
 def parse_params(data: dict[str, Any] | None, source: str = "params") -> Params:

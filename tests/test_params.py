@@ -173,3 +173,18 @@ def test_overrides_are_the_inverse_of_a_profiles_overrides_and_reject_unknown_ke
     assert params_with_overrides(["train.lr=3e-4"], repo_root / "params.yaml").train.lr == 3e-4
     with pytest.raises(ParamsError, match=r"with -S: train.lr: -1.0 is below the minimum"):
         params_with_overrides(["train.lr=-1"], repo_root / "params.yaml")
+
+
+def test_a_training_family_the_split_could_hold_out_is_refused(repo_root):
+    """A family the procedural set builds (assemblies, shape families) must be train-only: otherwise the split
+    may draw it as an unseen test category, and the test would measure blobs instead of the real categories."""
+    base = yaml.safe_load((repo_root / "params.yaml").read_text())
+    loose = apply_profile(base, {"split": {"train_only_categories": ["assembly", "blob"]}})
+    with pytest.raises(ParamsError, match=r"vessel \(300 objects\), solid \(200 objects\).*train_only_categories"):
+        parse_params(loose)
+    # a family without objects, or one named as a test category on purpose, is fine
+    parse_params(apply_profile(loose, {"meshes": {"shape_families": {"vessel": 0, "solid": 0}}}))
+    parse_params(apply_profile(loose, {"split": {"test_categories": ["vessel", "solid"]}}))
+    # a set of the user's own meshes has no procedural families to check
+    parse_params(apply_profile(loose, {"meshes": {"source": "my_meshes/"}}))
+    assert parse_params(base).meshes.training_families() == {"assembly": 2200, "blob": 300, "vessel": 300, "solid": 200}
