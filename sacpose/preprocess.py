@@ -38,55 +38,77 @@ __all__ = [
 
 # --- rotations --------------------------------------------------------------------------------
 
-def _intensity_offset(rgba: np.ndarray, caller: str) -> tuple[float, float, float]:
-    """(du, dv) from the mask centroid to the intensity centroid, and the mask's RMS radius (px)."""
+CANONICAL_MAX_SIDE = 128  # an object box larger than this (a photo) is shrunk to it before its gradients are read
+
+
+def _shading_gradient(rgba: np.ndarray, caller: str) -> tuple[float, float, float]:
+    """(gu, gv): the mean luminance gradient over the object's interior, and the mean gradient magnitude.
+
+    Luminance = mean of RGB; gradients by 3x3 Scharr (the most nearly isotropic 3x3 derivative); the interior
+    is where the object covers the whole pixel (alpha >= 250) eroded by one pixel, so the step from the
+    object to its background, or a resampled rim blending the two, never counts. An object box whose longer
+    side exceeds CANONICAL_MAX_SIDE is shrunk to it first, so a photo is read at a render's scale.
+    """
     if rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"{caller}: rgba must be (H, W, 4), got {rgba.shape}")
-    mask = (np.ascontiguousarray(rgba[..., 3]) >= 128).view(np.uint8)  # (H, W) 0/1
-    shape = cv2.moments(mask, binaryImage=True)
-    # Moments are linear, so the luminance's are the mean of the three channels' own: cv2 sums
-    # uint8 planes directly, 3.7x faster than a float luminance image (this runs per view per step).
-    m00 = m10 = m01 = 0.0
-    for channel in cv2.split(rgba)[:3]:
-        light = cv2.moments(cv2.bitwise_and(channel, channel, mask=mask))
-        m00, m10, m01 = m00 + light["m00"] / 3, m10 + light["m10"] / 3, m01 + light["m01"] / 3
-    if shape["m00"] == 0 or m00 <= 1e-6 * shape["m00"]:
+    rows, cols = np.nonzero(rgba[..., 3] >= 128)
+    if len(rows) == 0:
         return 0.0, 0.0, 0.0
-    radius = float(np.sqrt((shape["mu20"] + shape["mu02"]) / shape["m00"]))
-    return m10 / m00 - shape["m10"] / shape["m00"], m01 / m00 - shape["m01"] / shape["m00"], radius
+    # the mask's box with a pixel of margin: Sobel then needs no border
+    y0, y1 = max(rows.min() - 1, 0), min(rows.max() + 2, rgba.shape[0])
+    x0, x1 = max(cols.min() - 1, 0), min(cols.max() + 2, rgba.shape[1])
+    box = rgba[y0:y1, x0:x1]
+    side = max(box.shape[:2])
+    if side > CANONICAL_MAX_SIDE:
+        scale = CANONICAL_MAX_SIDE / side
+        size = (max(1, round(box.shape[1] * scale)), max(1, round(box.shape[0] * scale)))
+        box = cv2.resize(box, size, interpolation=cv2.INTER_AREA)
+    # where the object covers the whole pixel: a resampled image's rim blends the object with its background
+    solid = (box[..., 3] >= 250).astype(np.uint8)
+    interior = cv2.erode(solid, np.ones((3, 3), np.uint8), borderValue=0) > 0  # (h, w)
+    if not interior.any():
+        return 0.0, 0.0, 0.0
+    luminance = box[..., :3].astype(np.float32).mean(axis=-1)  # (h, w)
+    gu = cv2.Scharr(luminance, cv2.CV_32F, 1, 0)[interior]
+    gv = cv2.Scharr(luminance, cv2.CV_32F, 0, 1)[interior]
+    return float(gu.mean()), float(gv.mean()), float(np.hypot(gu, gv).mean())
 
 
-CANONICAL_MIN_STRENGTH = 0.02  # below: the shading barely says which side is bright, the turn is a guess
+CANONICAL_MIN_STRENGTH = 0.05  # below: the shading barely says which side is bright, the turn is a guess
 
 
 def canonical_turn_strength(rgba: np.ndarray) -> float:
-    """How clearly the shading fixes the canonical turn: centroid offset / the mask's RMS radius.
+    """How clearly the shading fixes the canonical turn, in [0, 1]: the length of the mean luminance
+    gradient over the mean gradient length (1: every gradient points the same way; 0: flat, or no
+    side brighter than another).
 
     Renders lit from one side (the default: light from above) score well above
     CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a flat-coloured photo,
     falls below it, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
     """
-    du, dv, radius = _intensity_offset(rgba, "canonical_turn_strength")
-    return float(np.hypot(du, dv) / radius) if radius > 0 else 0.0
+    gu, gv, magnitude = _shading_gradient(rgba, "canonical_turn_strength")
+    return float(np.hypot(gu, gv) / magnitude) if magnitude > 0 else 0.0
 
 
 def canonical_turn_deg(rgba: np.ndarray) -> float:
     """Counter-clockwise on-screen turn (degrees) that puts an object in its canonical in-plane pose.
 
-    Canonical: the object's intensity centroid lies straight below its mask centroid. The
-    intensity-centroid orientation of ORB (Rosin 1999), over the whole object: ``rgba`` (H, W, 4)
-    uint8, luminance = mean of RGB over the mask (alpha >= 128). The vector between the two
-    centroids turns with the image, so for any turn theta ``theta + canonical_turn_deg(turned)
-    == canonical_turn_deg(rgba)`` (mod 360): an in-plane turn of the input is undone, and what
-    is left of the relative in-plane rotation is what the two views' shading disagrees on. It
-    relies on light from one side making the same side bright in both views (the ``canonical``
-    baseline of ``pipeline.stages.evaluate`` measures what it recovers). Empty or flat object: 0.
+    Canonical: the object's mean luminance gradient (its shading, towards the bright side) points
+    straight down. ``rgba`` (H, W, 4) uint8, luminance = mean of RGB over the object's interior (alpha
+    >= 128, eroded by a pixel). The gradient turns with the image, so for any turn theta ``theta +
+    canonical_turn_deg(turned) == canonical_turn_deg(rgba)`` (mod 360, up to resampling): an in-plane
+    turn of the input is undone, and what is left of the relative in-plane rotation is what the two
+    views' shading disagrees on. It relies on light from one side making the same side bright in both
+    views (the ``canonical`` baseline of ``pipeline.stages.evaluate`` measures what it recovers). The
+    mean gradient replaced the intensity centroid's offset from the mask centroid (ORB's orientation),
+    which the outline biases: it left the turns of two views half a turn apart on 16 % of the plain
+    test pairs against 10 % (docs/probes.md, twenty-ninth stop). Empty or flat object: 0.
     """
-    du, dv, _ = _intensity_offset(rgba, "canonical_turn_deg")
-    if du * du + dv * dv < 1e-12:
+    gu, gv, _ = _shading_gradient(rgba, "canonical_turn_deg")
+    if gu * gu + gv * gv < 1e-12:
         return 0.0
     # turning by theta maps a direction at angle phi (from +u towards +v) to phi - theta; want +v
-    theta = np.degrees(np.arctan2(dv, du)) - 90.0
+    theta = np.degrees(np.arctan2(gv, gu)) - 90.0
     return float((theta + 180.0) % 360.0 - 180.0)
 
 

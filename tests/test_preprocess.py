@@ -176,12 +176,17 @@ def test_model_gives_the_same_rotation_for_uint8_and_float_images():
 
 
 def lit_object(size=96, angle_deg=25.0):
-    """(size, size, 4) RGBA: an elongated object whose bright end points along ``angle_deg``."""
+    """(size, size, 4) RGBA: an elongated object shaded brighter towards ``angle_deg``, smoothly, as a light
+    from that side shades a rounded body."""
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    a = np.deg2rad(angle_deg)
+    along = (xx - size / 2) * np.cos(a) + (yy - size / 2) * np.sin(a)
+    across = -(xx - size / 2) * np.sin(a) + (yy - size / 2) * np.cos(a)
+    inside = (along / (size / 3)) ** 2 + (across / (size / 8)) ** 2 <= 1
+    light = np.clip(130 + 120 * along / (size / 3), 0, 255)
     rgba = np.zeros((size, size, 4), np.uint8)
-    cv2.ellipse(rgba, (size // 2, size // 2), (size // 3, size // 8), angle_deg, 0, 360, (60, 60, 60, 255), -1)
-    end = np.array([size / 2, size / 2]) + size / 5 * np.array([np.cos(np.deg2rad(angle_deg)),
-                                                                 np.sin(np.deg2rad(angle_deg))])
-    cv2.circle(rgba, tuple(int(v) for v in end), size // 10, (250, 230, 200, 255), -1)
+    rgba[..., :3] = np.where(inside, light, 0)[..., None]
+    rgba[..., 3] = inside * 255
     return rgba
 
 
