@@ -41,8 +41,9 @@ __all__ = [
 CANONICAL_MAX_SIDE = 128  # an object box larger than this (a photo) is shrunk to it before its gradients are read
 
 
-def _shading_gradient(rgba: np.ndarray, caller: str) -> tuple[float, float, float]:
-    """(gu, gv): the mean luminance gradient over the object's interior, and the mean gradient magnitude.
+def _shading_gradient(rgba: np.ndarray, caller: str, magnitude: bool = False) -> tuple[float, float, float]:
+    """(gu, gv): the mean luminance gradient over the object's interior, and (``magnitude``) the mean
+    gradient length (else 0).
 
     Luminance = mean of RGB; gradients by 3x3 Scharr (the most nearly isotropic 3x3 derivative); the interior
     is where the object covers the whole pixel (alpha >= 250) eroded by one pixel, so the step from the
@@ -51,27 +52,33 @@ def _shading_gradient(rgba: np.ndarray, caller: str) -> tuple[float, float, floa
     """
     if rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"{caller}: rgba must be (H, W, 4), got {rgba.shape}")
-    rows, cols = np.nonzero(rgba[..., 3] >= 128)
-    if len(rows) == 0:
+    x, y, w, h = cv2.boundingRect((np.ascontiguousarray(rgba[..., 3]) >= 128).view(np.uint8))
+    if w == 0 or h == 0:
         return 0.0, 0.0, 0.0
-    # the mask's box with a pixel of margin: Sobel then needs no border
-    y0, y1 = max(rows.min() - 1, 0), min(rows.max() + 2, rgba.shape[0])
-    x0, x1 = max(cols.min() - 1, 0), min(cols.max() + 2, rgba.shape[1])
-    box = rgba[y0:y1, x0:x1]
+    # the mask's box with a pixel of margin: the derivatives then need no border
+    x0, y0 = max(x - 1, 0), max(y - 1, 0)
+    box = rgba[y0:min(y + h + 1, rgba.shape[0]), x0:min(x + w + 1, rgba.shape[1])]
     side = max(box.shape[:2])
     if side > CANONICAL_MAX_SIDE:
         scale = CANONICAL_MAX_SIDE / side
         size = (max(1, round(box.shape[1] * scale)), max(1, round(box.shape[0] * scale)))
         box = cv2.resize(box, size, interpolation=cv2.INTER_AREA)
     # where the object covers the whole pixel: a resampled image's rim blends the object with its background
-    solid = (box[..., 3] >= 250).astype(np.uint8)
-    interior = cv2.erode(solid, np.ones((3, 3), np.uint8), borderValue=0) > 0  # (h, w)
-    if not interior.any():
+    solid = (np.ascontiguousarray(box[..., 3]) >= 250).view(np.uint8)
+    interior = cv2.erode(solid, np.ones((3, 3), np.uint8), borderValue=0)  # (h, w) 0/1
+    count = cv2.countNonZero(interior)
+    if count == 0:
         return 0.0, 0.0, 0.0
-    luminance = box[..., :3].astype(np.float32).mean(axis=-1)  # (h, w)
-    gu = cv2.Scharr(luminance, cv2.CV_32F, 1, 0)[interior]
-    gv = cv2.Scharr(luminance, cv2.CV_32F, 0, 1)[interior]
-    return float(gu.mean()), float(gv.mean()), float(np.hypot(gu, gv).mean())
+    # the derivative of the mean of RGB is the mean of the channels' derivatives; a channel's Scharr is at most
+    # 16 * 255 in size, so the sum of three fits int16 exactly
+    channels = cv2.split(box)[:3]
+    gu = cv2.add(cv2.add(*(cv2.Scharr(c, cv2.CV_16S, 1, 0) for c in channels[:2])), cv2.Scharr(channels[2], cv2.CV_16S, 1, 0))
+    gv = cv2.add(cv2.add(*(cv2.Scharr(c, cv2.CV_16S, 0, 1) for c in channels[:2])), cv2.Scharr(channels[2], cv2.CV_16S, 0, 1))
+    mean_u, mean_v = cv2.mean(gu, mask=interior)[0] / 3.0, cv2.mean(gv, mask=interior)[0] / 3.0
+    length = 0.0
+    if magnitude:
+        length = cv2.mean(cv2.magnitude(gu.astype(np.float32), gv.astype(np.float32)), mask=interior)[0] / 3.0
+    return float(mean_u), float(mean_v), length
 
 
 CANONICAL_MIN_STRENGTH = 0.05  # below: the shading barely says which side is bright, the turn is a guess
@@ -86,7 +93,7 @@ def canonical_turn_strength(rgba: np.ndarray) -> float:
     CANONICAL_MIN_STRENGTH; an object lit evenly or from the camera, or a flat-coloured photo,
     falls below it, and its canonical turn is close to arbitrary (``sacpose.predict`` warns).
     """
-    gu, gv, magnitude = _shading_gradient(rgba, "canonical_turn_strength")
+    gu, gv, magnitude = _shading_gradient(rgba, "canonical_turn_strength", magnitude=True)
     return float(np.hypot(gu, gv) / magnitude) if magnitude > 0 else 0.0
 
 
