@@ -35,7 +35,7 @@ class ModelConfig:
     image_size: int = _f(64, 32, 1024, "square input size in pixels (multiple of patch_size)")
     patch_size: int = _f(16, 4, 32, "ViT patch size (power of two: the decoder upsamples by it)")
     canonical_inplane: bool = _f(
-        True, help="turn each input to its canonical in-plane pose (intensity centroid below the mask's) first; "
+        True, help="turn each input to its canonical in-plane pose (its mean shading gradient pointing down) first; "
                     "folded into dR, unfolded from the prediction")
     patch_embed: Literal["linear", "conv"] = _f(
         "conv", help="patch embedding: one linear p x p projection (ViT, CroCo) | a stride-2 conv stem")

@@ -215,6 +215,37 @@ def test_canonical_pose_has_the_bright_side_straight_down():
         canonical_turn_deg(np.zeros((8, 8), np.uint8))
 
 
+def test_canonical_turn_follows_the_shading_not_the_outline():
+    """A round body with a handle low on its right, both lit from below: the handle's pixels correlate the
+    outline's x with its brightness, which pulled the intensity centroid's offset (the turn before) 36 deg
+    off; every shading gradient points down, so the turn is the light's alone, at any in-plane turn."""
+    yy, xx = np.mgrid[0:N, 0:N] + 0.5
+    body = (xx - 36) ** 2 + (yy - 48) ** 2 < 24 ** 2
+    handle = (xx > 50) & (xx < 92) & (np.abs(yy - 74) < 8) & ~body
+    light = np.clip(70 + 150 * (yy - 16) / 64, 0, 255)  # brighter towards the bottom
+    grey = np.where(body | handle, light, 0)
+    rgba = np.dstack([grey] * 3 + [(body | handle) * 255]).astype(np.uint8)
+    assert abs(canonical_turn_deg(rgba)) < 0.5
+    for theta in (45.0, -120.0, 170.0):
+        turned = warp(rgba, rotation_about(theta, (N / 2, N / 2)), N)
+        assert abs((theta + canonical_turn_deg(turned) + 180.0) % 360.0 - 180.0) < 0.5
+
+
+def test_canonical_turn_reads_a_photo_at_a_renders_scale():
+    """An object box above CANONICAL_MAX_SIDE is shrunk before its gradients are read: the same object at
+    4x the size, or placed anywhere on a larger canvas, turns the same."""
+    import cv2
+    from sacpose.preprocess import CANONICAL_MAX_SIDE
+
+    rgba = lit_object(angle_deg=-60.0)
+    big = cv2.resize(rgba, (4 * N, 4 * N), interpolation=cv2.INTER_LINEAR)
+    assert 4 * N > CANONICAL_MAX_SIDE
+    canvas = np.zeros((6 * N, 6 * N, 4), np.uint8)
+    canvas[N:5 * N, 2 * N:6 * N] = big
+    assert abs(canonical_turn_deg(big) - canonical_turn_deg(rgba)) < 1.0
+    assert canonical_turn_deg(canvas) == pytest.approx(canonical_turn_deg(big), abs=1e-6)
+
+
 def test_unfold_turns_inverts_folding_both_images():
     rng = np.random.default_rng(0)
     for _ in range(5):
