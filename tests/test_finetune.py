@@ -69,7 +69,8 @@ def test_finetuning_fits_the_pairs_it_tunes_on(setup):
     the tuned model errs far less than the model it started from."""
     base, _ = setup
     linemod = {"root": str(base / "lm"), "objects": ["1", "2"], "pairs_per_object": 4}
-    params = parse_params({"train": {"epochs": 40, "batch_size": 4, "device": "cpu", "warmup_steps": 1, "lr": 3e-3,
+    # 80 epochs at 1e-3 end at 20 to 25 deg on one or two threads; 40 at 3e-3 ended anywhere from 45 to 79
+    params = parse_params({"train": {"epochs": 80, "batch_size": 4, "device": "cpu", "warmup_steps": 1, "lr": 1e-3,
                                      "augment_inplane_p": 0.0, "augment_background_p": 0.0,
                                      "augment_residual_turn_p": 0.0},
                            "evaluate": {"linemod": {**linemod, "objects": ["3"]}}})

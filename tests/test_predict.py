@@ -123,7 +123,7 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
 
     from sacpose.geometry import angular_error_deg
     from sacpose.image_geometry import rotation_about, warp
-    from sacpose.preprocess import fold_inplane
+    from sacpose.preprocess import canonical_turn_deg, fold_inplane
 
     root, _ = files
     torch.manual_seed(0)
@@ -134,14 +134,22 @@ def test_canonical_model_is_equivariant_to_an_inplane_turn_of_the_reference(file
     def error(a, b):
         return float(angular_error_deg(torch.from_numpy(a), torch.from_numpy(b)))
 
-    errors = []
-    for theta in (35.0, -120.0, 170.0):
-        turned = warp(ref, rotation_about(theta, (48.0, 48.0)), 96)  # about the principal point
-        turn = fold_inplane(np.eye(3), theta)
-        errors.append(error(turn @ base, predict(model, query, turned).dR))
-    # what is left is resampling the 32 px input twice instead of once (a model without the
-    # canonical turn has no such guarantee, but no property says how far off it must be)
-    assert max(errors) < 5.0, errors
+    def errors(thetas):
+        out = []
+        for theta in thetas:
+            turned = warp(ref, rotation_about(theta, (48.0, 48.0)), 96)  # about the principal point
+            left = (theta + canonical_turn_deg(turned) - canonical_turn_deg(ref) + 180.0) % 360.0 - 180.0
+            assert abs(left) < 3.0, (theta, left)  # the canonical turn undoes the turn, up to resampling
+            out.append(error(fold_inplane(np.eye(3), theta) @ base, predict(model, query, turned).dR))
+        return out
+
+    # quarter turns move whole pixels, so the canonical turn sees the same shading: what is left is
+    # resampling the 32 px input twice instead of once
+    assert max(errors((90.0, -90.0, 180.0))) < 5.0
+    # other turns resample the reference first, which moves its canonical turn by up to about 2 deg (the
+    # shading gradient of a 96 px render), and an untrained model's answer by up to about 11; a turn not
+    # undone would leave the whole theta (35 deg or more)
+    assert max(errors((35.0, -120.0, 170.0))) < 15.0
 
 
 def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_path):
