@@ -1,4 +1,4 @@
-"""python -m research {train,plot,profile,confidence} ...: the research probes behind docs/probes.md.
+"""python -m research {train,plot,profile,confidence,compare,errors,turns} ...: the research probes behind docs/probes.md.
 
     train    train params.yaml (with -S overrides) for some steps, scoring fixed subsets: a learning curve
     plot     learning curves of several probes side by side
@@ -6,6 +6,7 @@
     confidence  which per-pair signals predict the error (logistic fits on validation, AUROC per set)
     compare  two runs' errors on the same pairs: the difference per set, with a bootstrap interval over objects
     errors   what kind of wrong a run's answers are: error bands per set, and whether the large ones are in-plane turns
+    turns    canonical-turn estimators screened by the canonical baseline alone, beside the world-up and key-light oracles
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import sys
 
 COMMANDS = {"train": "research.train_probe", "plot": "research.plot_curves", "profile": "research.step_profile",
             "confidence": "research.confidence_probe", "compare": "research.compare_runs",
-            "errors": "research.error_modes"}
+            "errors": "research.error_modes", "turns": "research.turn_screen"}
 
 
 def main(argv: list[str] | None = None) -> int:
