@@ -40,7 +40,22 @@ def start_stage(parser: argparse.ArgumentParser, argv=None,
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     warn_inert(params, tuple(s.split(".")[0] for s in sections), logging.getLogger("pipeline.params"))
+    warn_native_numpy(logging.getLogger("pipeline.cli"))
     return args, params
+
+
+def numpy_dispatches_avx512() -> bool:
+    """Whether this process's numpy runs its AVX-512 kernels (the package's cap did not take: numpy came first)."""
+    from numpy.core._multiarray_umath import __cpu_features__  # numpy 1.26 (the pinned one)
+    return bool(__cpu_features__.get("AVX512F"))
+
+
+def warn_native_numpy(log: logging.Logger) -> None:
+    """One warning where numpy uses AVX-512: this stage's bytes may then differ from another machine's."""
+    if numpy_dispatches_avx512():
+        log.warning("numpy runs its AVX-512 kernels here (it was imported before pipeline, or "
+                    "NPY_DISABLE_CPU_FEATURES is set without them): outputs may differ in the last bits from "
+                    "another machine's; start the stage with python -m pipeline.stages.<name> for the same bytes")
 
 
 def add_path(parser: argparse.ArgumentParser, flag: str, help: str) -> None:

@@ -7,6 +7,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import pipeline  # noqa: E402,F401  before numpy: in-process stages then compute what the stage processes do
 
 
 @pytest.fixture
