@@ -4,8 +4,10 @@ Each SPLIT is a packed split (``data/shards/val``, ``data/eval_sets/dev_pybullet
 spaced pairs of it, every estimator turns each view as the model's input is given it (the stored crop
 under the pair's fixed perturbation), and the ``canonical`` baseline (identity between the two turned
 views, ``pipeline.evaluation.scoring.run_canonical``) is scored against the truth: its mAE and the share
-of pairs over 120 deg off. Lower is a better turn for the model too: where ``canonical`` is over 120 deg
-off, the network's own answer mostly is as well (docs/probes.md, twenty-ninth stop).
+of pairs over 120 deg off. Among estimators of the same frame (the gradient's variants) lower is a better
+turn for the model too: where ``canonical`` is over 120 deg off, the network's answer mostly is as well
+(docs/probes.md, twenty-ninth stop). A turn into another frame is not: the default's network given the
+world-up oracle is 14 to 23 deg worse, having learned its inputs bright side down (thirtieth stop).
 
 Estimators:
     gradient   the default, ``sacpose.preprocess.canonical_turn_deg`` (the mean shading gradient down)
