@@ -80,6 +80,7 @@ model:
   image_size: 64  # square input size in pixels (multiple of patch_size)
   patch_size: 16  # ViT patch size, px (power of two: the decoder upsamples by it)
   canonical_inplane: true  # turn each input so its mean shading gradient points down (bright side below); folded into dR
+  mask_input: true  # the network reads the object mask: RGB outside it zeroed, the mask a fourth input channel
   patch_embed: conv  # conv: stride-2 conv stem | linear: one linear patch projection (ViT, CroCo weights)
   embed_dim: 128  # token width C, shared by all modules
   depth: 2  # backbone transformer blocks

@@ -79,9 +79,14 @@ class Subject:
         self.losses = torch.compile(LossModule(self.model), dynamic=False) if compiled else self.model.compute_losses
         self.compile_s: float | None = None if not compiled else 0.0
 
+    def one_inputs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The one-pair input as the network reads it (RGB, and the mask under model.mask_input)."""
+        return (self.model.inputs(self.one["query"], self.one["query_mask"]),
+                self.model.inputs(self.one["ref"], self.one["ref_mask"]))
+
     def infer(self) -> None:
         self.model.eval()
-        self.model.predict_rotation(self.one["query"], self.one["ref"])
+        self.model.predict_rotation(*self.one_inputs())
 
     def train_step(self, opt: torch.optim.Optimizer) -> None:
         self.model.train()
@@ -106,9 +111,9 @@ class Subject:
 
     def static(self) -> dict[str, float]:
         self.model.eval()
-        macs_inf = count_macs(lambda: self.model.predict_rotation(self.one["query"], self.one["ref"]))
+        macs_inf = count_macs(lambda: self.model.predict_rotation(*self.one_inputs()))
         with torch.no_grad():
-            macs_train = count_macs(lambda: self.model(self.one["query"], self.one["ref"], symmetric=True))
+            macs_train = count_macs(lambda: self.model(*self.one_inputs(), symmetric=True))
         return {"params_M": sum(p.numel() for p in self.model.parameters()) / 1e6,
                 "gmacs_inference_per_pair": macs_inf / 1e9, "gmacs_train_forward_per_pair": macs_train / 1e9}
 

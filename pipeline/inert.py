@@ -40,6 +40,8 @@ RULES = (
          "model.triangulate_iters=0 and triangulate_train=false", ("model.triangulate_prior",)),
     Rule(lambda p: not p.model.confidence, "model.confidence=false", ("loss.alpha",)),
     Rule(lambda p: p.train.schedule != "step", "train.schedule is not step", ("train.step_epochs", "train.step_gamma")),
+    Rule(lambda p: p.model.mask_input, "model.mask_input=true: the network never sees a pasted background",
+         ("train.augment_background_p",)),
     Rule(lambda p: p.train.augment_residual_turn_p == 0, "train.augment_residual_turn_p=0",
          ("train.augment_residual_turn_deg",)),
     Rule(lambda p: p.render.backend != "blender", "render.backend is not blender",

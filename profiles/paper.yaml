@@ -28,6 +28,7 @@ pack:
 model:
   image_size: 224  # CroCo v2 ViT-B/16 shapes (the paper)
   canonical_inplane: false  # the paper feeds the images as they are
+  mask_input: false  # RGB alone: CroCo's patch projection reads three channels
   patch_embed: linear  # one linear patch projection, as CroCo (its weights need it)
   embed_dim: 768
   depth: 12

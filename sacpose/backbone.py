@@ -28,29 +28,29 @@ CROCO_DECODER_PREFIXES = ("decoder_embed.", "dec_blocks.", "dec_norm.", "mask_to
 
 
 class PatchEmbed(nn.Module):
-    """(B, 3, S, S) -> (B, N, C) with N = (S / p)^2 tokens in row-major order."""
+    """(B, 3 or 4, S, S) -> (B, N, C) with N = (S / p)^2 tokens in row-major order."""
 
-    def __init__(self, patch_size: int, dim: int):
+    def __init__(self, patch_size: int, dim: int, in_channels: int = 3):
         super().__init__()
-        self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
+        self.proj = nn.Conv2d(in_channels, dim, kernel_size=patch_size, stride=patch_size)
 
     def forward(self, img: torch.Tensor, stem_side: int = 0) -> tuple[torch.Tensor, None]:
         return self.proj(img).flatten(2).transpose(1, 2), None  # (B, N, C); no finer map
 
 
 class ConvPatchEmbed(nn.Module):
-    """(B, 3, S, S) -> (B, N, C): log2(p) stride-2 3x3 conv stages, then a 1x1 projection.
+    """(B, 3 or 4, S, S) -> (B, N, C): log2(p) stride-2 3x3 conv stages, then a 1x1 projection.
 
     The convolutional stem of Xiao et al. 2021 ("Early convolutions help transformers see
     better"): a ViT trained from scratch on little data optimises far better with it than with
     one linear p x p patch projection. Widths double from C / 2^(stages - 1) up to C.
     """
 
-    def __init__(self, patch_size: int, dim: int):
+    def __init__(self, patch_size: int, dim: int, in_channels: int = 3):
         super().__init__()
         stages = patch_size.bit_length() - 1  # patch_size is a power of two
         widths = [max(dim >> (stages - 1 - i), 16) for i in range(stages)]
-        layers, width_in = [], 3
+        layers, width_in = [], in_channels
         for width in widths:
             layers += [nn.Conv2d(width_in, width, 3, stride=2, padding=1, bias=False),
                        nn.GroupNorm(1, width), nn.GELU()]
@@ -74,8 +74,9 @@ class ViTBackbone(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.image_size, self.grid = cfg.image_size, cfg.grid_size
-        self.patch_embed = (ConvPatchEmbed(cfg.patch_size, cfg.embed_dim) if cfg.patch_embed == "conv"
-                            else PatchEmbed(cfg.patch_size, cfg.embed_dim))
+        self.in_channels = 4 if cfg.mask_input else 3
+        self.patch_embed = (ConvPatchEmbed(cfg.patch_size, cfg.embed_dim, self.in_channels) if cfg.patch_embed == "conv"
+                            else PatchEmbed(cfg.patch_size, cfg.embed_dim, self.in_channels))
         self.enc_blocks = nn.ModuleList(
             [Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
         self.enc_norm = layer_norm(cfg.embed_dim)
@@ -89,12 +90,14 @@ class ViTBackbone(nn.Module):
         return self.patch_embed.widths[(self.image_size // size).bit_length() - 2]
 
     def forward(self, img: torch.Tensor, stem_side: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """img (B, 3, S, S) RGB in [0, 1] -> features (B, N, C) and the conv stem's map at side
+        """img (B, 3, S, S) RGB in [0, 1] (model.mask_input: (B, 4, S, S), the mask last) -> features (B, N, C)
+        and the conv stem's map at side
         ``stem_side`` (B, Cs, stem_side, stem_side) (model.match_grid; None for 0 or a linear embedding)."""
-        if img.shape[-3:] != (3, self.image_size, self.image_size):
-            raise ValueError(f"backbone expects (B, 3, {self.image_size}, {self.image_size}) images, "
+        if img.shape[-3:] != (self.in_channels, self.image_size, self.image_size):
+            raise ValueError(f"backbone expects (B, {self.in_channels}, {self.image_size}, {self.image_size}) images, "
                              f"got {tuple(img.shape)}")
-        img = (img - self.mean) / self.std
+        rgb = (img[:, :3] - self.mean) / self.std
+        img = torch.cat([rgb, 2 * img[:, 3:] - 1], dim=1) if self.in_channels == 4 else rgb  # mask {0, 1} -> {-1, 1}
         x, stem_map = self.patch_embed(img, stem_side)  # (B, N, C)
         rope = self.rope(self.pos)  # once per forward, shared by every block
         for blk in self.enc_blocks:

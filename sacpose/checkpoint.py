@@ -31,6 +31,9 @@ FIELDS_ADDED_LATER = {ModelConfig: {"match_grid": 0, "svd_centre": False, "fine_
                                     "match_context": False, "test_time_views": "given", "triangulate_iters": 0,
                                     "triangulate_train": False, "refine_grid": 0},
                       LossConfig: {"matchability_weight": 0.0}}
+# Fields added since version 2 (which stores every field it knew): a file without one was written before the
+# field existed and holds the model built with this value (model.mask_input: RGB alone, three input channels).
+FIELDS_ADDED_SINCE_VERSION_2 = {ModelConfig: {"mask_input": False}}
 
 
 def _uses_matching_head(section: dict) -> bool:
@@ -77,7 +80,8 @@ def _removed(path: Path, cls, key: str, value, absent: bool, accepted: str, what
 def _config(cls, section: dict | None, path: Path, version: int = FORMAT_VERSION):
     fields = {f.name for f in dataclasses.fields(cls)}
     stored = dict(section or {})
-    section = {**(FIELDS_ADDED_LATER.get(cls, {}) if version == 1 else {}), **stored}
+    section = {**(FIELDS_ADDED_LATER.get(cls, {}) if version == 1 else {}), **FIELDS_ADDED_SINCE_VERSION_2.get(cls, {}),
+               **stored}
     for key, (accepts, accepted) in FIELDS_REMOVED.get(cls, {}).items():
         if key in section:
             value = section.pop(key)

@@ -37,6 +37,8 @@ class ModelConfig:
     canonical_inplane: bool = _f(
         True, help="turn each input to its canonical in-plane pose (its mean shading gradient pointing down) first; "
                     "folded into dR, unfolded from the prediction")
+    mask_input: bool = _f(
+        True, help="the network reads the object mask: RGB outside it zeroed, the mask a fourth channel; false: RGB as given")
     patch_embed: Literal["linear", "conv"] = _f(
         "conv", help="patch embedding: one linear p x p projection (ViT, CroCo) | a stride-2 conv stem")
     embed_dim: int = _f(128, 16, 2048, "token width C, shared by all modules")
@@ -113,6 +115,9 @@ class ModelConfig:
         if self.backbone_weights and self.patch_embed != "linear":
             raise ValueError("model.patch_embed must be 'linear' with model.backbone_weights: "
                              "CroCo checkpoints hold a linear patch projection")
+        if self.mask_input and self.backbone_weights:
+            raise ValueError("model.mask_input needs no model.backbone_weights: CroCo's patch projection reads RGB "
+                             "alone, not the mask channel")
         stages = self.stem_sizes
         if self.match_grid:
             if self.patch_embed != "conv" or self.match_grid not in stages or self.points != "match":
@@ -172,7 +177,7 @@ PRESETS: dict[str, dict[str, object]] = {
     "default": {},
     # CroCo v2 ViT-B/16 shapes with the paper's structure (profiles/paper.yaml trains this model,
     # without the keypoint encoder and with the plain SVD gradient: tests/test_params.py)
-    "croco_vitb": dict(image_size=224, patch_embed="linear", canonical_inplane=False, embed_dim=768, depth=12,
+    "croco_vitb": dict(image_size=224, patch_embed="linear", canonical_inplane=False, mask_input=False, embed_dim=768, depth=12,
                        num_heads=12, interaction_depth=3, interaction_heads=8, keypoints="learned",
                        correspondence_depth=4, correspondence_heads=8, decoder_dim=256, points="ray", match_grid=0,
                        test_time_views="given"),

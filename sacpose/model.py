@@ -162,6 +162,18 @@ class SACPose(nn.Module):
         """(B, 3, S, S) x 2 -> dR (B, 3, 3) mapping query-camera to reference-camera coordinates."""
         return self.estimate(query_img, ref_img)["dR"]
 
+    def inputs(self, images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """What the network reads: (B, 3, S, S) images and (B, 1, S, S) {0, 1} masks -> float (B, 3 or 4, S, S).
+
+        With ``model.mask_input`` the RGB outside the mask is zeroed and the mask is a fourth channel: the crop
+        and the canonical turn read the object mask already, and a pasted background then never reaches the
+        network (a black object on the zeroed background keeps its outline in the fourth channel)."""
+        images = image_to_float(images)
+        if not self.cfg.mask_input:
+            return images
+        masks = mask_to_float(masks, images)
+        return torch.cat([images * masks, masks], dim=1)
+
     def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Training step: both images act as query (``loss.both_directions``; else the query only).
         Returns "loss" and logged terms.
@@ -172,8 +184,9 @@ class SACPose(nn.Module):
         """
         images = image_to_float(torch.cat([batch["query"], batch["ref"]], dim=0))  # (2B, 3, S, S)
         B = batch["query"].shape[0]
-        out = self(images[:B], images[B:], symmetric=self.loss_cfg.both_directions)
         masks = mask_to_float(torch.cat([batch["query_mask"], batch["ref_mask"]], dim=0), images)  # (2B, 1, S, S)
+        inputs = self.inputs(images, masks)  # (2B, 3 or 4, S, S)
+        out = self(inputs[:B], inputs[B:], symmetric=self.loss_cfg.both_directions)
         dR_gt = torch.cat([batch["dR"], batch["dR"].mT], dim=0)  # (2B, 3, 3): ref as query inverts dR
         surface = None
         if "query_points" in batch:

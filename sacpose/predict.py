@@ -110,9 +110,9 @@ def predict(model: SACPose, query_rgba: np.ndarray, ref_rgba: np.ndarray) -> Pre
                 log.warning("%s image: its shading barely shows which side is lit (canonical-turn strength %.3f < "
                             "%.2f); the model's in-plane turn assumes light from above and no camera roll, so "
                             "expect an in-plane error up to 180 deg", name, strength, CANONICAL_MIN_STRENGTH)
-    query, _ = model_inputs(query_rgba, size, turns[0])
-    ref, _ = model_inputs(ref_rgba, size, turns[1])
-    out = model.estimate(query[None], ref[None])
+    query = model.inputs(*(t[None] for t in model_inputs(query_rgba, size, turns[0])))
+    ref = model.inputs(*(t[None] for t in model_inputs(ref_rgba, size, turns[1])))
+    out = model.estimate(query, ref)
     spread = float(out["spread_deg"][0]) if "spread_deg" in out else float("nan")
     if model.calibration is not None and all(name in out for name in model.calibration.evidence):
         confidence = float(model.calibration.probability({name: out[name].double().numpy()

@@ -246,7 +246,8 @@ def rotation_errors(model: torch.nn.Module, loader: Iterable[dict], device: torc
                               **{name: [] for name in EVIDENCE}}
     for batch in loader:
         batch = to_device(batch, device)
-        out = module.estimate(batch["query"], batch["ref"], views)
+        out = module.estimate(module.inputs(batch["query"], batch["query_mask"]),
+                              module.inputs(batch["ref"], batch["ref_mask"]), views)
         dR_gt = batch["dR"].to(out["dR"].dtype)
         eye = torch.eye(3, dtype=dR_gt.dtype, device=dR_gt.device).expand_as(dR_gt)
         parts["error_deg"].append(angular_error_deg(dR_gt, out["dR"]).cpu())

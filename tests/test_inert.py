@@ -45,6 +45,9 @@ def test_changing_the_option_makes_the_key_count_again():
     assert "model.n_kpt" not in inert_keys(params_with("model.keypoints=learned"), ("model",))
     assert "train.augment_residual_turn_deg" in inert_keys(params_with("train.augment_residual_turn_p=0"), ("train",))
     assert "train.augment_residual_turn_deg" not in inert_keys(params_with(), ("train",))
+    # the network reads RGB times the mask: the training backgrounds never reach it
+    assert "train.augment_background_p" in inert_keys(params_with("model.mask_input=true"), ("train",))
+    assert "train.augment_background_p" not in inert_keys(params_with("model.mask_input=false"), ("train",))
 
 
 def test_a_stage_names_its_inert_keys_in_one_warning_line(tmp_path):

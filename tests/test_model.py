@@ -84,13 +84,13 @@ def test_forward_shapes_default():
     cfg = ModelConfig()
     model = SACPose(cfg)
     b = make_batch(2, cfg.image_size)
+    q, r = model.inputs(b["query"], b["query_mask"]), model.inputs(b["ref"], b["ref_mask"])  # RGB and mask
     K = cfg.num_keypoints
     P = cfg.points_grid ** 2  # the default matches on the stem's finer cells
-    check_shapes(model(b["query"], b["ref"]), 2, K, cfg.image_size, cfg.grid_size ** 2, D=2, P=P, recon=False)
-    check_shapes(model(b["query"], b["ref"], symmetric=True), 2, K, cfg.image_size, cfg.grid_size ** 2, D=4, P=P,
-                 recon=False)
+    check_shapes(model(q, r), 2, K, cfg.image_size, cfg.grid_size ** 2, D=2, P=P, recon=False)
+    check_shapes(model(q, r, symmetric=True), 2, K, cfg.image_size, cfg.grid_size ** 2, D=4, P=P, recon=False)
     model.eval()
-    R = model.predict_rotation(b["query"], b["ref"])
+    R = model.predict_rotation(q, r)
     assert R.shape == (2, 3, 3) and not R.requires_grad and is_rotation(R)
 
 
@@ -543,10 +543,11 @@ def test_cross_attention_off_leaves_every_correspondence_block_blind_to_the_othe
     calls = []
     hooks = [b.register_forward_hook(lambda m, args, out: calls.append((args[0], out))) for b in blocks]
     b1, b2 = make_batch(2, 64, seed=1), make_batch(2, 64, seed=2)
+    query, ref1, ref2 = (model.inputs(b[f"{side}"], b[f"{side}_mask"]) for b, side in ((b1, "query"), (b1, "ref"), (b2, "ref")))
     with torch.no_grad():
-        model(b1["query"], b1["ref"], symmetric=False, reconstruct=False)
+        model(query, ref1, symmetric=False, reconstruct=False)
         first, calls[:] = list(calls), []
-        model(b1["query"], b2["ref"], symmetric=False, reconstruct=False)
+        model(query, ref2, symmetric=False, reconstruct=False)
     for h in hooks:
         h.remove()
     compared = 0
@@ -578,3 +579,38 @@ def test_self_attention_off_leaves_each_cell_blind_to_the_others_of_its_image(se
         with torch.no_grad():
             others = (block(x, ctx) - block(moved, ctx))[0, 1:].abs().max()
         assert (others < 1e-6) if not self_attention else (others > 1e-4)
+
+
+@pytest.mark.parametrize("patch_embed", ["linear", "conv"])
+def test_mask_input_reads_the_mask_and_nothing_outside_it(patch_embed):
+    """model.mask_input: the network reads RGB times the mask and the mask as a fourth channel, so what lies
+    outside the mask (a pasted background) changes no answer, while the mask itself does; without it the
+    same background change moves the answer. Training reaches the mask channel's weights."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, mask_input=True, patch_embed=patch_embed)
+    model = SACPose(cfg, TINY_LOSS).eval()
+    b = make_batch(2, cfg.image_size, seed=5)
+    q_mask, r_mask = b["query_mask"], b["ref_mask"]
+    background = torch.rand(b["query"].shape, generator=torch.Generator().manual_seed(9))
+    pasted = b["query"] * q_mask + background * (1 - q_mask)  # the same object, another background
+    given, other = model.inputs(b["query"], q_mask), model.inputs(pasted, q_mask)
+    assert given.shape == (2, 4, cfg.image_size, cfg.image_size) and torch.equal(given, other)
+    ref = model.inputs(b["ref"], r_mask)
+    dR = model.estimate(given, ref)["dR"]
+    assert is_rotation(dR) and torch.equal(model.estimate(other, ref)["dR"], dR)
+    grown = torch.maximum(q_mask, torch.roll(q_mask, 3, dims=-1))  # another outline over the same pixels
+    assert not torch.allclose(model.estimate(model.inputs(b["query"], grown), ref)["dR"], dR, atol=1e-4)
+    rgb = SACPose(replace(cfg, mask_input=False), TINY_LOSS).eval()
+    assert rgb.inputs(b["query"], q_mask).shape[1] == 3
+    assert not torch.allclose(rgb.estimate(pasted, b["ref"])["dR"], rgb.estimate(b["query"], b["ref"])["dR"], atol=1e-4)
+    model.train()
+    model.compute_losses(b)["loss"].backward()
+    first = model.backbone.patch_embed.proj if patch_embed == "linear" else model.backbone.patch_embed.stem[0]
+    assert first.weight.shape[1] == 4 and torch.any(first.weight.grad[:, 3] != 0)
+    with pytest.raises(ValueError, match=r"backbone expects \(B, 4"):
+        model(b["query"], b["ref"])  # RGB alone: the caller forgot model.inputs
+
+
+def test_mask_input_refuses_rgb_backbone_weights():
+    with pytest.raises(ValueError, match="model.mask_input"):
+        ModelConfig(mask_input=True, patch_embed="linear", backbone_weights="croco.pth")

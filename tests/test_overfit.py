@@ -95,7 +95,8 @@ def fixed_pairs(grid: int = IMAGE_SIZE // 16) -> dict[str, torch.Tensor]:
 
 def eval_error(model: SACPose, batch) -> float:
     model.eval()
-    err = angular_error_deg(model.estimate(batch["query"], batch["ref"], views="given")["dR"], batch["dR"]).mean()
+    query, ref = model.inputs(batch["query"], batch["query_mask"]), model.inputs(batch["ref"], batch["ref_mask"])
+    err = angular_error_deg(model.estimate(query, ref, views="given")["dR"], batch["dR"]).mean()
     model.train()
     return float(err)
 
@@ -141,7 +142,8 @@ def mean_confidence(model: SACPose, batch) -> float:
     """Mean confidence c of the query keypoints' correspondences (eval mode)."""
     model.eval()
     with torch.no_grad():
-        return float(model(batch["query"], batch["ref"], reconstruct=False)["confidence"].mean())
+        query, ref = model.inputs(batch["query"], batch["query_mask"]), model.inputs(batch["ref"], batch["ref_mask"])
+        return float(model(query, ref, reconstruct=False)["confidence"].mean())
 
 
 @pytest.fixture

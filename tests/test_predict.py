@@ -166,6 +166,24 @@ def test_model_file_from_before_match_grid_loads_as_the_token_grid_model(tmp_pat
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
 
 
+def test_model_file_from_before_mask_input_loads_as_the_rgb_model(tmp_path):
+    """A version-2 file written before `model.mask_input` existed has no such key: its network read RGB alone
+    (three input channels), although the field's default is now the mask channel too."""
+    cfg = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=8)
+    torch.manual_seed(0)
+    model = SACPose(cfg, TINY_LOSS)
+    sections = {"model": to_mapping(cfg), "loss": to_mapping(TINY_LOSS)}
+    del sections["model"]["mask_input"]  # as a file of the previous default stores it
+    save_model(tmp_path / "rgb.pt", model, sections)
+    loaded, meta = load_model(tmp_path / "rgb.pt")
+    assert meta["version"] == 2 and loaded.cfg.mask_input is False and loaded.cfg == cfg
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+    with_mask = replace(cfg, mask_input=True)  # the new default's file stores the key and loads as written
+    save_model(tmp_path / "mask.pt", SACPose(with_mask, TINY_LOSS), {"model": to_mapping(with_mask),
+                                                                     "loss": to_mapping(TINY_LOSS)})
+    assert load_model(tmp_path / "mask.pt")[0].backbone.patch_embed.stem[0].weight.shape[1] == 4
+
+
 # The match model of the CPU default at the tiny sizes, and the removed options (docs/decisions.md) as a
 # file written before their removal stores them, at the values this code builds.
 MATCH = replace(TINY_MODEL, image_size=64, patch_embed="conv", points="match", keypoints="dense", match_grid=8)
