@@ -26,6 +26,7 @@ model:
   image_size: 64
   patch_size: 16
   canonical_inplane: true
+  mask_input: true
   patch_embed: conv
   embed_dim: 128
   depth: 2
